@@ -1,0 +1,760 @@
+"""Streams byte-compatible with milk ImageStreamIO 2.00: writer, lossless ring reader, keywords.
+
+Memory-ordering note: the writer's protocol (write flag, data, ring slot, times, ring index,
+cnt0, write flag, posts) relies on stores becoming visible in program order, which x86_64
+guarantees (TSO). Readers validate every copy (see ``Reader.read``) and never return a torn frame.
+"""
+from __future__ import annotations
+
+import ctypes
+import errno
+import fcntl
+import math
+import mmap
+import os
+import threading
+import time
+from collections.abc import MutableMapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import layout
+from .errors import NoFreeSemaphoreError, StreamChangedError, StreamError, StreamFormatError
+from .semaphore import InFileSemaphore
+
+DEFAULT_MODE = 0o660
+RELINK_POLL_S = 0.2     # longest single semaphore wait before the reader checks for a new writer
+_NS = 1_000_000_000
+_HEAD_SPINS = 20000     # reads of a header held mid-write before giving up and waiting instead
+
+_claimed_slots: set[tuple[int, int, int]] = set()   # (st_dev, inode, slot) held in this process
+_claim_lock = threading.Lock()
+
+
+def shm_dir() -> str:
+    """Stream directory: $MILK_SHM_DIR if it exists, else /milk/shm, else /tmp (as ImageStreamIO)."""
+    env = os.environ.get("MILK_SHM_DIR")
+    if env and os.path.isdir(env):
+        return env
+    if os.path.isdir("/milk/shm"):
+        return "/milk/shm"
+    return "/tmp"
+
+
+def stream_path(name: str) -> str:
+    """Path of the file of stream ``name``: <shm_dir()>/<name>.im.shm."""
+    if not name or "/" in name or len(name) > layout.NAME_MAX:
+        raise ValueError(f"invalid stream name {name!r}: 1..{layout.NAME_MAX} chars, no '/'")
+    return os.path.join(shm_dir(), name + ".im.shm")
+
+
+def pid_alive(pid: int) -> bool:
+    """True when ``pid`` is a running (not zombie) process. PID reuse is not detected."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rsplit(b")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True
+    return state not in (b"Z", b"X")
+
+
+def _now_ns() -> int:
+    return time.clock_gettime_ns(time.CLOCK_REALTIME)
+
+
+def _ts_ns(ts: layout.Timespec) -> int:
+    return ts.tv_sec * _NS + ts.tv_nsec
+
+
+def _set_ts(ts: layout.Timespec, ns: int) -> None:
+    ts.tv_sec, ts.tv_nsec = divmod(ns, _NS)
+
+
+def _time_to_ns(t) -> int:
+    """Epoch time given as float/int seconds or a (tv_sec, tv_nsec) pair, in nanoseconds."""
+    if isinstance(t, tuple):
+        sec, nsec = t
+        return int(sec) * _NS + int(nsec)
+    return round(float(t) * _NS)
+
+
+@dataclass(slots=True)
+class FrameInfo:
+    """Metadata of a returned frame.
+
+    cnt0 : the stream's frame counter of this frame.
+    atime_ns, writetime_ns : acquisition and write times, ns since the epoch (CLOCK_REALTIME);
+        0 when a C writer left the ring slot's metadata empty.
+    lost : frames skipped just before this one (the reader fell more than ``ring`` behind).
+    relinked : True on the first frame after the reader followed a re-created stream.
+    """
+
+    cnt0: int
+    atime_ns: int
+    writetime_ns: int
+    lost: int = 0
+    relinked: bool = False
+
+    @property
+    def atime(self) -> float:
+        """Acquisition time, seconds since the epoch."""
+        return self.atime_ns / _NS
+
+    @property
+    def writetime(self) -> float:
+        """Write time, seconds since the epoch."""
+        return self.writetime_ns / _NS
+
+
+class Keywords(MutableMapping):
+    """The stream's keyword slots as a mapping: int → 'L', float → 'D', str (≤ 15 chars) → 'S'.
+
+    Writes make the slot's ``cnt`` odd while in progress and bump it again when done; readers
+    retry while it is odd or changed (nothing locks keyword writes).
+    """
+
+    def __init__(self, slots, stream_name: str):
+        self._slots = slots
+        self._stream_name = stream_name
+
+    def _index(self, name: str) -> int | None:
+        key = name.encode()
+        for i, kw in enumerate(self._slots):
+            if kw.type in (b"L", b"D", b"S") and kw.name == key:
+                return i
+        return None
+
+    def _read(self, i: int):
+        kw = self._slots[i]
+        while True:
+            before = kw.cnt
+            if before % 2:
+                continue
+            kind = kw.type
+            if kind == b"L":
+                value = kw.value.numl
+            elif kind == b"D":
+                value = kw.value.numf
+            else:
+                value = kw.value.valstr.decode("ascii", "replace")
+            comment = kw.comment.decode("ascii", "replace")
+            if kw.cnt == before:
+                return value, comment
+
+    def __getitem__(self, name: str):
+        i = self._index(name)
+        if i is None:
+            raise KeyError(f"stream '{self._stream_name}' has no keyword {name!r}")
+        return self._read(i)[0]
+
+    def comment(self, name: str) -> str:
+        """The keyword's comment string."""
+        i = self._index(name)
+        if i is None:
+            raise KeyError(f"stream '{self._stream_name}' has no keyword {name!r}")
+        return self._read(i)[1]
+
+    def __setitem__(self, name: str, value) -> None:
+        self.set(name, value)
+
+    def set(self, name: str, value, comment: str | None = None) -> None:
+        """Set keyword ``name`` (≤ 15 ASCII chars) to ``value``, optionally with a comment."""
+        if not name or len(name.encode()) > layout.KEYWORD_NAME_MAX:
+            raise ValueError(f"keyword name {name!r} must be 1..{layout.KEYWORD_NAME_MAX} chars")
+        if isinstance(value, (bool, np.bool_)) or not isinstance(
+                value, (int, float, str, np.integer, np.floating)):
+            raise TypeError(f"keyword {name!r}: value {value!r} is not an int, float or str")
+        if isinstance(value, str) and len(value.encode()) > layout.KEYWORD_STRING_MAX:
+            raise ValueError(f"keyword {name!r}: string {value!r} is longer than "
+                             f"{layout.KEYWORD_STRING_MAX} bytes")
+        if comment is not None and len(comment.encode()) > layout.KEYWORD_COMMENT_MAX:
+            raise ValueError(f"keyword {name!r}: comment longer than "
+                             f"{layout.KEYWORD_COMMENT_MAX} bytes")
+        i = self._index(name)
+        if i is None:
+            free = [j for j, kw in enumerate(self._slots) if kw.type not in (b"L", b"D", b"S")]
+            if not free:
+                raise StreamError(f"stream '{self._stream_name}': all {len(self._slots)} keyword "
+                                  "slots are used; create it with more keywords")
+            i = free[0]
+        kw = self._slots[i]
+        kw.cnt += 1
+        kw.name = name.encode()
+        if isinstance(value, str):
+            kw.value.valstr = value.encode()
+            kw.type = b"S"
+        elif isinstance(value, (int, np.integer)):
+            kw.value.numl = int(value)
+            kw.type = b"L"
+        else:
+            kw.value.numf = float(value)
+            kw.type = b"D"
+        if comment is not None:
+            kw.comment = comment.encode()
+        kw.cnt += 1
+
+    def __delitem__(self, name: str) -> None:
+        i = self._index(name)
+        if i is None:
+            raise KeyError(f"stream '{self._stream_name}' has no keyword {name!r}")
+        kw = self._slots[i]
+        kw.cnt += 1
+        kw.type = b"N"
+        kw.cnt += 1
+
+    def __iter__(self):
+        names = [kw.name.decode("ascii", "replace") for kw in self._slots
+                 if kw.type in (b"L", b"D", b"S")]
+        return iter(names)
+
+    def __len__(self) -> int:
+        return sum(kw.type in (b"L", b"D", b"S") for kw in self._slots)
+
+
+class Stream:
+    """A mapped ImageStreamIO stream. Make one with ``Stream.create`` or ``Stream.open``.
+
+    Frames are numpy arrays of C-order shape (size[2], size[1], size[0]): a 2-D frame is [y, x].
+    """
+
+    def __init__(self, path: str, fd: int, mm: mmap.mmap, version: str):
+        self.path = path
+        self.version = version
+        self._fd = fd
+        self._mm = mm
+        self._file_inode = os.fstat(fd).st_ino
+        self._dev = os.fstat(fd).st_dev
+        h = self._hdr = layout.Header.from_buffer(mm)
+        sec = self.sections = layout.sections_of(h, version)
+        self.name = h.name.decode("ascii", "replace")
+        self.shape = layout.numpy_shape(h.naxis, h.size)
+        self.dtype = layout.DATATYPES[h.datatype]
+        self.ring = int(h.CBsize)
+        self._data = np.ndarray(self.shape, self.dtype, buffer=mm, offset=sec.data)
+        self._cb_data = (np.ndarray((self.ring,) + self.shape, self.dtype, buffer=mm,
+                                    offset=sec.cb_data) if self.ring else None)
+        self._cb_md = ((layout.CBFrameMD * self.ring).from_buffer(mm, sec.cb_metadata)
+                       if self.ring else ())
+        self._read_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_read_pid)
+        self._write_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_write_pid)
+        self.keywords = Keywords((layout.Keyword * h.NBkw).from_buffer(mm, sec.keywords),
+                                 self.name)
+        if version == layout.VERSION:
+            self._base = ctypes.c_char.from_buffer(mm)
+            base = ctypes.addressof(self._base)
+            self._sems = [InFileSemaphore(base + sec.semaphores + layout.SEM_T_SIZE * i)
+                          for i in range(h.sem)]
+        else:
+            from .legacy import open_named_semaphores
+            self._base = None
+            self._sems = open_named_semaphores(os.path.dirname(path), self.name, h.sem)
+
+    # ---------------------------------------------------------------- making and opening
+    @classmethod
+    def create(cls, name: str, shape, dtype="float32", ring: int = 64, semaphores: int = 10,
+               keywords: int = 16, mode: int = DEFAULT_MODE,
+               imagetype: int = layout.MATH_DATA) -> "Stream":
+        """Create stream ``name``, replacing an existing one (the new file has a new inode).
+
+        Parameters
+        ----------
+        shape : numpy C-order frame shape, 1 to 3 axes ([y, x] for 2-D).
+        dtype : pixel type, one of ImageStreamIO's 13 types.
+        ring : circular-buffer depth in frames (0: no ring, readers see only the newest frame).
+        semaphores : semaphore slots, one per concurrent reader.
+        keywords : keyword slots.
+        mode : file permission bits (default 0o660; ImageStreamIO uses 0o666).
+        """
+        shape = tuple(int(n) for n in np.atleast_1d(shape)) if not isinstance(shape, int) \
+            else (int(shape),)
+        if not 1 <= len(shape) <= 3 or min(shape) < 1:
+            raise ValueError(f"shape {shape} must have 1..3 axes, each >= 1")
+        dt = np.dtype(dtype)
+        if dt not in layout.DATATYPE_CODES:
+            raise ValueError(f"dtype {dt} is not an ImageStreamIO type; use one of "
+                             f"{sorted(str(d) for d in layout.DATATYPE_CODES)}")
+        for label, value, top in (("ring", ring, 2**32 - 1), ("semaphores", semaphores, 2**16 - 1),
+                                  ("keywords", keywords, 2**16 - 1)):
+            if not 0 <= int(value) <= top:
+                raise ValueError(f"{label}={value} must be in 0..{top}")
+        path = stream_path(name)
+        size = layout.header_size_from_shape(shape)
+        nelement = math.prod(shape)
+        sec = layout.compute_sections(nelement, dt.itemsize, len(shape), size, imagetype,
+                                      keywords, semaphores, ring)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL, mode)
+        try:
+            os.fchmod(fd, mode)
+            os.ftruncate(fd, sec.file_size)
+            mm = mmap.mmap(fd, sec.file_size)
+            _initialize(mm, sec, name, shape, size, nelement, dt, imagetype, keywords,
+                        semaphores, ring, os.fstat(fd).st_ino)
+            os.rename(tmp, path)
+        except BaseException:
+            os.close(fd)
+            os.unlink(tmp)
+            raise
+        return cls(path, fd, mm, layout.VERSION)
+
+    @classmethod
+    def open(cls, name: str) -> "Stream":
+        """Open an existing stream; FileNotFoundError names the path when it is absent."""
+        return cls.open_path(stream_path(name))
+
+    @classmethod
+    def open_path(cls, path: str) -> "Stream":
+        """Open the stream file at ``path``, refusing a corrupt, truncated or unknown one."""
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except FileNotFoundError:
+            raise FileNotFoundError(errno.ENOENT, "no stream file", path) from None
+        try:
+            size = os.fstat(fd).st_size
+            if size <= layout.HEADER_SIZE:
+                raise StreamFormatError(f"{path}: file is {size} bytes, not more than the "
+                                        f"{layout.HEADER_SIZE}-byte header: truncated")
+            mm = mmap.mmap(fd, size)
+            try:
+                version = layout.validate_header(layout.Header.from_buffer_copy(mm), size, path)
+            except BaseException:
+                mm.close()
+                raise
+        except BaseException:
+            os.close(fd)
+            raise
+        return cls(path, fd, mm, version)
+
+    def close(self) -> None:
+        """Unmap the stream (the file stays)."""
+        if self._mm is None:
+            return
+        self._hdr = self._data = self._cb_data = self._cb_md = self._base = None
+        self._read_pid = self._write_pid = None
+        self.keywords = None
+        self._sems = []
+        try:
+            self._mm.close()
+        except BufferError:  # a view still exported elsewhere; the GC unmaps later
+            pass
+        os.close(self._fd)
+        self._mm = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __repr__(self) -> str:
+        return (f"Stream({self.name!r}, shape={self.shape}, dtype={self.dtype}, "
+                f"ring={self.ring}, path={self.path!r})")
+
+    # ---------------------------------------------------------------- state
+    @property
+    def cnt0(self) -> int:
+        """Frame counter of the newest frame (0 before the first write)."""
+        return self._hdr.cnt0
+
+    @property
+    def inode(self) -> int:
+        """Inode recorded in the header (the mapped file's inode when the header has none)."""
+        return self._hdr.inode or self._file_inode
+
+    @property
+    def header(self) -> layout.Header:
+        """The live header structure (read-only use)."""
+        return self._hdr
+
+    def semaphore_values(self) -> list[int]:
+        """Current value of every semaphore."""
+        return [s.value() for s in self._sems]
+
+    def reader_pids(self) -> list[int]:
+        """semReadPID of every slot (0 or -1: free)."""
+        return [int(p) for p in self._read_pid]
+
+    def writer_pids(self) -> list[int]:
+        """semWritePID of every slot (the PID that last posted it)."""
+        return [int(p) for p in self._write_pid]
+
+    # ---------------------------------------------------------------- writing
+    def write(self, frame, atime=None, cnt0: int | None = None) -> int:
+        """Copy ``frame`` in, stamp it, bump cnt0 and post every semaphore; return the new cnt0.
+
+        Parameters
+        ----------
+        frame : array of exactly the stream's shape and dtype.
+        atime : acquisition time, epoch seconds (float) or (tv_sec, tv_nsec); default now.
+        cnt0 : set the frame counter to this value (must exceed the current one) instead of
+            adding 1, e.g. to carry a camera's hardware frame number.
+        """
+        if self.version != layout.VERSION:
+            raise StreamError(f"stream '{self.name}' is a legacy {self.version} stream: "
+                              "read-only support")
+        arr = np.asarray(frame)
+        if arr.shape != self.shape or arr.dtype != self.dtype:
+            raise ValueError(f"stream '{self.name}' expects shape {self.shape} dtype "
+                             f"{self.dtype}; got shape {arr.shape} dtype {arr.dtype}")
+        h = self._hdr
+        if cnt0 is None:
+            new_cnt0 = h.cnt0 + 1
+        else:
+            new_cnt0 = int(cnt0)
+            if new_cnt0 <= h.cnt0:
+                raise ValueError(f"stream '{self.name}': cnt0 must increase, it is {h.cnt0} "
+                                 f"and {new_cnt0} was given")
+        atime_ns = _now_ns() if atime is None else _time_to_ns(atime)
+        h.write = 1
+        self._data[...] = arr
+        if self.ring:
+            index = h.CBindex + 1
+            cycle = h.CBcycle
+            if index >= self.ring:
+                index = 0
+                cycle += 1
+            self._cb_data[index] = arr
+            md = self._cb_md[index]
+            md.cnt0 = new_cnt0
+            md.cnt1 = h.cnt1
+            _set_ts(md.atime, atime_ns)
+        writetime_ns = _now_ns()
+        if self.ring:
+            _set_ts(md.writetime, writetime_ns)
+        _set_ts(h.writetime, writetime_ns)
+        _set_ts(h.atime, atime_ns)
+        if self.ring:
+            h.CBcycle = cycle
+            h.CBindex = index
+        h.cnt0 = new_cnt0
+        h.write = 0
+        self._write_pid[:] = os.getpid()
+        for sem in self._sems:
+            sem.post_capped(layout.SEMAPHORE_MAXVAL)
+        return new_cnt0
+
+    # ---------------------------------------------------------------- reading helpers
+    def reader(self) -> "Reader":
+        """A reader with its own semaphore slot, starting at the current frame."""
+        return Reader(self.path)
+
+    def latest(self, out: np.ndarray | None = None) -> tuple[np.ndarray, FrameInfo]:
+        """The newest frame (a copy) and its metadata, without waiting."""
+        out = _output_buffer(self, out)
+        got = self._copy_current(out, time.monotonic() + 1.0)
+        if got is None:
+            raise StreamError(f"stream '{self.name}': the writer has held the write flag for "
+                              "over 1 s (a writer killed mid-frame?)")
+        return out, got
+
+    def _head(self):
+        """Consistent (ring position, cnt0) of the newest frame, or None while mid-write."""
+        h = self._hdr
+        ring = self.ring
+        for _ in range(_HEAD_SPINS):
+            if h.write:
+                continue
+            cnt_before = h.cnt0
+            cycle = h.CBcycle
+            index = h.CBindex
+            if h.cnt0 == cnt_before and not h.write:
+                return cycle * ring + index, cnt_before
+        return None
+
+    def _copy_slot(self, position: int, out: np.ndarray) -> FrameInfo | None:
+        """Copy ring position ``position``; None when the writer touched the slot meanwhile."""
+        slot = position % self.ring
+        md = self._cb_md[slot]
+        cnt_before = md.cnt0
+        np.copyto(out, self._cb_data[slot])
+        atime_ns = _ts_ns(md.atime)
+        writetime_ns = _ts_ns(md.writetime)
+        cnt_after = md.cnt0
+        head = self._head()
+        if head is None or cnt_after != cnt_before or head[0] >= position + self.ring:
+            return None
+        if cnt_after == 0:  # a C writer that does not fill the ring metadata
+            cnt_after = head[1] - (head[0] - position)
+        return FrameInfo(cnt_after, atime_ns, writetime_ns)
+
+    def _copy_current(self, out: np.ndarray, deadline: float) -> FrameInfo | None:
+        """Copy the main data buffer, retrying torn copies until ``deadline`` (monotonic s)."""
+        h = self._hdr
+        while True:
+            for _ in range(1000):
+                if h.write:
+                    continue
+                cnt_before = h.cnt0
+                np.copyto(out, self._data)
+                atime_ns = _ts_ns(h.atime)
+                writetime_ns = _ts_ns(h.writetime)
+                if not h.write and h.cnt0 == cnt_before:
+                    return FrameInfo(cnt_before, atime_ns, writetime_ns)
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0)
+
+    def _slot_lock(self):
+        return _SlotLock(self._fd, self.sections.sem_read_pid, 4 * len(self._sems))
+
+
+class _SlotLock:
+    """Process- and thread-exclusive section around claiming a semReadPID slot."""
+
+    def __init__(self, fd: int, start: int, length: int):
+        self._args = (fd, start, length)
+
+    def __enter__(self):
+        _claim_lock.acquire()
+        fd, start, length = self._args
+        fcntl.lockf(fd, fcntl.LOCK_EX, length, start, os.SEEK_SET)
+
+    def __exit__(self, *exc):
+        fd, start, length = self._args
+        fcntl.lockf(fd, fcntl.LOCK_UN, length, start, os.SEEK_SET)
+        _claim_lock.release()
+
+
+def _output_buffer(stream: Stream, out: np.ndarray | None) -> np.ndarray:
+    if out is None:
+        return np.empty(stream.shape, stream.dtype)
+    if out.shape != stream.shape or out.dtype != stream.dtype or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous array of shape {stream.shape} dtype "
+                         f"{stream.dtype}; got shape {out.shape} dtype {out.dtype}")
+    return out
+
+
+def _initialize(mm, sec, name, shape, size, nelement, dt, imagetype, nkw, nsem, ring, inode):
+    """Fill a new, zeroed stream file; the version string goes in last."""
+    h = layout.Header.from_buffer(mm)
+    now = _now_ns()
+    h.name = name.encode()
+    h.naxis = len(shape)
+    h.size[:] = size
+    h.nelement = nelement
+    h.datatype = layout.DATATYPE_CODES[dt]
+    h.imagetype = imagetype
+    _set_ts(h.creationtime, now)
+    _set_ts(h.lastaccesstime, now)
+    h.creatorPID = os.getpid()
+    h.ownerPID = 0
+    h.shared = 1
+    h.inode = inode
+    h.location = -1
+    h.sem = nsem
+    h.NBproctrace = layout.NB_PROCTRACE
+    h.NBkw = nkw
+    h.CBsize = ring
+    h.imdatamemsize = nelement * dt.itemsize
+    base_obj = ctypes.c_char.from_buffer(mm)
+    base = ctypes.addressof(base_obj)
+    for i in range(nsem):
+        InFileSemaphore(base + sec.semaphores + layout.SEM_T_SIZE * i).initialize(0)
+    InFileSemaphore(base + sec.semlog).initialize(0)
+    del base_obj
+    np.ndarray((nsem,), np.int32, buffer=mm, offset=sec.sem_read_pid)[:] = -1
+    np.ndarray((nsem,), np.int32, buffer=mm, offset=sec.sem_write_pid)[:] = -1
+    trig = np.ndarray((layout.NB_PROCTRACE,), np.int32, buffer=mm, offset=sec.proctrace + 48,
+                      strides=(layout.PROCTRACE_SIZE,))
+    trig[:] = -1   # STREAM_PROC_TRACE.trigsemindex
+    for kw in (layout.Keyword * nkw).from_buffer(mm, sec.keywords):
+        kw.type = b"N"
+    h.version = layout.VERSION.encode()
+    del h, trig
+
+
+class Reader:
+    """Reads every frame of a stream in order through its own semaphore slot.
+
+    A new reader starts at the current frame: its first ``read`` returns the first frame
+    written after it was made. It returns frames losslessly while less than ``ring`` frames
+    behind; further behind it skips to the oldest frame still held and reports the skipped
+    count (``info.lost``, cumulative ``lost``).
+    """
+
+    def __init__(self, path: str):
+        self._path = path
+        self._stream = Stream.open_path(path)
+        self.name = self._stream.name
+        self.shape = self._stream.shape
+        self.dtype = self._stream.dtype
+        self.lost = 0
+        self._pending_lost = 0
+        self._relinked = False
+        self._slot = None
+        self._claim_slot()
+        self._start_at_current()
+
+    @property
+    def slot(self) -> int:
+        """Index of the semaphore (and semReadPID entry) this reader holds."""
+        return self._slot
+
+    @property
+    def stream(self) -> Stream:
+        """The stream currently followed (replaced after a relink)."""
+        return self._stream
+
+    def _start_at_current(self):
+        s = self._stream
+        self._skip_margin = 0
+        if s.ring:
+            head = None
+            while head is None:
+                head = s._head()
+            self._next = head[0] + 1
+        else:
+            self._last_cnt0 = s.cnt0
+
+    def _claim_slot(self):
+        s = self._stream
+        me = os.getpid()
+        pids = s._read_pid
+        with s._slot_lock():
+            for i in range(len(pids)):
+                pid = int(pids[i])
+                mine = (s._dev, s._file_inode, i) in _claimed_slots
+                if pid in (0, -1) or (pid == me and not mine) or (pid != me and not pid_alive(pid)):
+                    pids[i] = me
+                    _claimed_slots.add((s._dev, s._file_inode, i))
+                    self._slot = i
+                    break
+            else:
+                raise NoFreeSemaphoreError(
+                    f"stream '{s.name}': all {len(pids)} semaphore slots are held by live "
+                    f"processes (semReadPID {[int(p) for p in pids]}); close a reader or create "
+                    "the stream with more semaphores")
+        self._sem = s._sems[self._slot]
+        self._sem.flush()
+
+    def _release_slot(self):
+        s = self._stream
+        if self._slot is None or s._mm is None:
+            return
+        if int(s._read_pid[self._slot]) == os.getpid():
+            s._read_pid[self._slot] = 0
+        _claimed_slots.discard((s._dev, s._file_inode, self._slot))
+        self._slot = None
+
+    def close(self) -> None:
+        """Give the semaphore slot back and unmap."""
+        if self._stream is None:
+            return
+        self._release_slot()
+        self._stream.close()
+        self._stream = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def read(self, timeout: float = 1.0, out: np.ndarray | None = None):
+        """The next unread frame (a copy, or ``out`` filled) and its FrameInfo.
+
+        Raises TimeoutError naming the stream and the wait when no frame came within
+        ``timeout`` seconds, StreamChangedError when the stream was re-created with another
+        shape or dtype.
+        """
+        out = _output_buffer(self._stream, out)
+        deadline = time.monotonic() + timeout
+        while True:
+            info = self._try_read(out)
+            if info is not None:
+                info.lost = self._pending_lost
+                info.relinked = self._relinked
+                self._pending_lost = 0
+                self._relinked = False
+                return out, info
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                if self._relink_if_recreated():
+                    continue
+                raise TimeoutError(f"stream '{self.name}' ({self._path}): no new frame within "
+                                   f"{timeout:.3f} s{self._missing_note()}")
+            if not self._sem.wait(min(remaining, RELINK_POLL_S)):
+                self._relink_if_recreated()
+
+    def latest(self, out: np.ndarray | None = None):
+        """The newest frame and its FrameInfo, without waiting (the read position is kept)."""
+        return self._stream.latest(out)
+
+    def _try_read(self, out: np.ndarray) -> FrameInfo | None:
+        s = self._stream
+        if not s.ring:
+            info = s._copy_current(out, time.monotonic())
+            if info is None or info.cnt0 == self._last_cnt0:
+                return None
+            if info.cnt0 > self._last_cnt0 + 1:
+                self._note_lost(info.cnt0 - self._last_cnt0 - 1)
+            self._last_cnt0 = info.cnt0
+            return info
+        while True:
+            head = s._head()
+            if head is None or head[0] < self._next:
+                return None
+            if head[0] - self._next >= s.ring:
+                oldest = head[0] - s.ring + 1 + self._skip_margin
+                self._note_lost(oldest - self._next)
+                self._next = oldest
+            info = s._copy_slot(self._next, out)
+            if info is not None:
+                self._next += 1
+                self._skip_margin = 0
+                return info
+            self._skip_margin = min(self._skip_margin + 1, s.ring - 1)
+
+    def _note_lost(self, n: int):
+        self._pending_lost += n
+        self.lost += n
+
+    def _missing_note(self) -> str:
+        if not os.path.exists(self._path):
+            return "; the stream file is gone (writer stopped?)"
+        return ""
+
+    def _relink_if_recreated(self) -> bool:
+        """Follow a re-created stream (new inode); True when relinked."""
+        try:
+            inode = os.stat(self._path).st_ino
+        except FileNotFoundError:
+            return False
+        old = self._stream
+        if inode == old.inode:
+            return False
+        try:
+            new = Stream.open_path(self._path)
+        except (FileNotFoundError, StreamFormatError):
+            return False  # half-made: try again at the next timeout
+        if new.shape != old.shape or new.dtype != old.dtype:
+            new.close()
+            raise StreamChangedError(
+                f"stream '{self.name}' was re-created with shape {new.shape} dtype {new.dtype}; "
+                f"this reader expects shape {old.shape} dtype {old.dtype}")
+        self._release_slot()
+        old.close()
+        self._stream = new
+        self._claim_slot()
+        self._skip_margin = 0
+        if new.ring:
+            self._next = 1
+        else:
+            self._last_cnt0 = 0
+        self._relinked = True
+        return True
