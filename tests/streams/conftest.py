@@ -1,0 +1,40 @@
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+PROCS = os.path.join(os.path.dirname(__file__), "procs.py")
+
+
+@pytest.fixture
+def shm(tmp_path, monkeypatch):
+    """A private stream directory, exported to child processes through MILK_SHM_DIR."""
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    return tmp_path
+
+
+@pytest.fixture
+def spawn():
+    """Start helper processes (procs.py); every one still running is killed at the end."""
+    children = []
+
+    def start(*args):
+        proc = subprocess.Popen([sys.executable, PROCS, *map(str, args)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        children.append(proc)
+        return proc
+
+    yield start
+    for proc in children:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def expect_line(proc, expected="ready"):
+    line = proc.stdout.readline().strip()
+    assert line == expected, f"helper said {line!r}; stderr: {proc.stderr.read()}"

@@ -1,0 +1,208 @@
+"""Single-process behaviour: writing, reading, the ring, keywords, slots, errors."""
+import os
+import time
+
+import numpy as np
+import pytest
+
+from streams import (NoFreeSemaphoreError, Stream, StreamChangedError, StreamError, shm_dir,
+                     stream_path)
+
+
+def frame(shape, value, dtype="float32"):
+    return np.full(shape, value, dtype)
+
+
+def test_shm_dir_order(tmp_path, monkeypatch):
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    assert shm_dir() == str(tmp_path)
+    assert stream_path("cam") == os.path.join(str(tmp_path), "cam.im.shm")
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path / "missing"))
+    assert shm_dir() == ("/milk/shm" if os.path.isdir("/milk/shm") else "/tmp")
+    monkeypatch.delenv("MILK_SHM_DIR")
+    assert shm_dir() == ("/milk/shm" if os.path.isdir("/milk/shm") else "/tmp")
+
+
+def test_reader_starts_at_current_frame_and_reads_in_order(shm):
+    s = Stream.create("camsci", shape=(64, 64), dtype="float32", ring=64, semaphores=10)
+    s.write(frame((64, 64), 1.0))
+    r = Stream.open("camsci").reader()
+    with pytest.raises(TimeoutError, match=r"camsci.*0\.100 s"):
+        r.read(timeout=0.1)                       # frame 1 predates the reader
+    latest, info = r.latest()
+    assert info.cnt0 == 1 and (latest == 1).all()
+    for v in range(2, 12):
+        s.write(frame((64, 64), v), atime=100.5 + v)
+    for v in range(2, 12):
+        got, info = r.read(timeout=1.0)
+        assert info.cnt0 == v and (got == v).all() and info.lost == 0
+        assert info.atime == pytest.approx(100.5 + v)
+        assert info.writetime_ns > 0
+    r.close()
+    s.close()
+
+
+def test_read_into_caller_buffer(shm):
+    s = Stream.create("buf", shape=(8, 4), dtype="uint16", ring=4)
+    r = s.reader()
+    s.write(frame((8, 4), 3, "uint16"))
+    out = np.zeros((8, 4), np.uint16)
+    got, _ = r.read(1.0, out=out)
+    assert got is out and (out == 3).all()
+    with pytest.raises(ValueError, match=r"shape \(8, 4\) dtype uint16"):
+        r.read(1.0, out=np.zeros((4, 8), np.uint16))
+    r.close()
+    s.close()
+
+
+def test_ring_lossless_within_depth_and_exact_loss_beyond(shm):
+    ring = 16
+    s = Stream.create("ring", shape=(4, 4), ring=ring)
+    r = s.reader()
+    for v in range(1, ring + 1):                 # exactly `ring` frames behind: all held
+        s.write(frame((4, 4), v))
+    assert [r.read(1.0)[1].cnt0 for _ in range(ring)] == list(range(1, ring + 1))
+    for v in range(ring + 1, ring + 1 + 3 * ring):
+        s.write(frame((4, 4), v))
+    got, info = r.read(1.0)
+    assert info.lost == 2 * ring and info.cnt0 == 3 * ring + 1 and (got == info.cnt0).all()
+    rest = [r.read(1.0)[1] for _ in range(ring - 1)]
+    assert [i.cnt0 for i in rest] == list(range(3 * ring + 2, 4 * ring + 1))
+    assert all(i.lost == 0 for i in rest) and r.lost == 2 * ring
+    r.close()
+    s.close()
+
+
+def test_explicit_cnt0_is_carried(shm):
+    s = Stream.create("hw", shape=(2, 2), ring=8)
+    r = s.reader()
+    s.write(frame((2, 2), 0), cnt0=1000)
+    s.write(frame((2, 2), 0), cnt0=1005)
+    assert [r.read(1.0)[1].cnt0 for _ in range(2)] == [1000, 1005]
+    assert r.lost == 0                            # loss comes from ring positions, not cnt0
+    with pytest.raises(ValueError, match="must increase.*1005.*1005"):
+        s.write(frame((2, 2), 0), cnt0=1005)
+    r.close()
+    s.close()
+
+
+def test_no_ring_stream_sees_newest_and_counts_jumps(shm):
+    s = Stream.create("flat", shape=(3,), dtype="float64", ring=0)
+    r = s.reader()
+    s.write(np.ones(3))
+    assert r.read(1.0)[1].cnt0 == 1
+    for _ in range(4):
+        s.write(np.ones(3) * 2)
+    got, info = r.read(1.0)
+    assert info.cnt0 == 5 and info.lost == 3 and (got == 2).all()
+    r.close()
+    s.close()
+
+
+def test_bad_write_leaves_stream_unchanged(shm):
+    s = Stream.create("strict", shape=(4, 6), dtype="float32", ring=4)
+    s.write(frame((4, 6), 1.0))
+    before = open(s.path, "rb").read()
+    with pytest.raises(ValueError, match=r"expects shape \(4, 6\) dtype float32; got shape "
+                                         r"\(6, 4\) dtype float32"):
+        s.write(frame((6, 4), 2.0))
+    with pytest.raises(ValueError, match=r"dtype float32; got shape \(4, 6\) dtype float64"):
+        s.write(frame((4, 6), 2.0, "float64"))
+    assert open(s.path, "rb").read() == before
+    s.close()
+
+
+def test_stuck_write_flag_is_never_returned(shm):
+    s = Stream.create("stuck", shape=(4,), ring=4)
+    r = s.reader()
+    s.write(np.ones(4, np.float32))
+    s.header.write = 1                            # a writer killed mid-frame
+    with pytest.raises(TimeoutError):
+        r.read(timeout=0.3)
+    s.header.write = 0
+    assert r.read(0.5)[1].cnt0 == 1
+    r.close()
+    s.close()
+
+
+def test_keywords(shm):
+    s = Stream.create("kw", shape=(2,), keywords=3)
+    s.keywords["EXPTIME"] = 0.001
+    s.keywords["NFRAME"] = 12
+    s.keywords.set("FILTER", "H-band", comment="science filter")
+    other = Stream.open("kw")
+    assert dict(other.keywords) == {"EXPTIME": 0.001, "NFRAME": 12, "FILTER": "H-band"}
+    assert other.keywords.comment("FILTER") == "science filter"
+    s.keywords["NFRAME"] = 13
+    assert other.keywords["NFRAME"] == 13 and len(other.keywords) == 3
+    with pytest.raises(StreamError, match="all 3 keyword slots"):
+        s.keywords["MORE"] = 1
+    with pytest.raises(ValueError, match="longer than 15"):
+        s.keywords["FILTER"] = "a string that is too long"
+    with pytest.raises(TypeError):
+        s.keywords["BAD"] = [1]
+    del s.keywords["NFRAME"]
+    assert "NFRAME" not in other.keywords
+    with pytest.raises(KeyError, match="NFRAME"):
+        other.keywords["NFRAME"]
+    other.close()
+    s.close()
+
+
+def test_slots_are_never_shared_and_released(shm):
+    s = Stream.create("slots", shape=(2,), semaphores=3)
+    readers = [s.reader() for _ in range(3)]
+    assert sorted(r.slot for r in readers) == [0, 1, 2]
+    assert s.reader_pids() == [os.getpid()] * 3
+    with pytest.raises(NoFreeSemaphoreError, match="all 3 semaphore slots are held"):
+        s.reader()
+    readers[1].close()
+    assert s.reader_pids()[1] == 0
+    with s.reader() as again:
+        assert again.slot == 1
+    assert s.reader_pids()[1] == 0
+    for r in readers:
+        r.close()
+    s.close()
+
+
+def test_dead_pid_slot_is_reclaimed(shm):
+    s = Stream.create("dead", shape=(2,), semaphores=1)
+    pid = os.fork()
+    if pid == 0:
+        os._exit(0)
+    os.waitpid(pid, 0)
+    s._read_pid[0] = pid                          # left behind by a process now gone
+    with s.reader() as r:
+        assert r.slot == 0 and s.reader_pids() == [os.getpid()]
+    s.close()
+
+
+def test_recreated_stream_relinks_or_names_the_change(shm):
+    s = Stream.create("re", shape=(4, 4), ring=8)
+    r = s.reader()
+    s.write(frame((4, 4), 1))
+    assert r.read(1.0)[1].cnt0 == 1
+    s2 = Stream.create("re", shape=(4, 4), ring=8)
+    s2.write(frame((4, 4), 7))
+    got, info = r.read(timeout=2.0)
+    assert info.relinked and info.cnt0 == 1 and (got == 7).all()
+    s2.write(frame((4, 4), 8))
+    assert not r.read(1.0)[1].relinked
+    s3 = Stream.create("re", shape=(5, 4), dtype="float64", ring=8)
+    with pytest.raises(StreamChangedError, match=r"shape \(5, 4\) dtype float64.*"
+                                                 r"shape \(4, 4\) dtype float32"):
+        r.read(timeout=1.0)
+    for x in (r, s, s2, s3):
+        x.close()
+
+
+def test_timeout_waits_as_long_as_asked(shm):
+    s = Stream.create("slow", shape=(2,), ring=4)
+    r = s.reader()
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match="slow.*0.500 s"):
+        r.read(timeout=0.5)
+    assert 0.45 < time.monotonic() - t0 < 5.0
+    r.close()
+    s.close()
