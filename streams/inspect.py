@@ -8,6 +8,7 @@ import time
 import numpy as np
 
 from . import layout
+from .errors import StreamError
 from .stream import Stream, pid_alive, shm_dir, stream_path
 
 SUFFIX = ".im.shm"
@@ -30,7 +31,7 @@ def list_streams(directory: str | None = None, sample_s: float = 0.2) -> list[di
         name = os.path.basename(path)[: -len(SUFFIX)]
         try:
             s = Stream.open_path(path)
-        except (OSError, ValueError) as exc:
+        except (OSError, StreamError) as exc:
             rows.append({"name": name, "error": str(exc)})
             continue
         opened.append((s, s.cnt0, time.monotonic()))

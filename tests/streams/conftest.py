@@ -35,6 +35,10 @@ def spawn():
         proc.stderr.close()
 
 
-def expect_line(proc, expected="ready"):
-    line = proc.stdout.readline().strip()
-    assert line == expected, f"helper said {line!r}; stderr: {proc.stderr.read()}"
+@pytest.fixture
+def expect_line():
+    """Assert that a helper process printed ``expected`` (default "ready") as its next line."""
+    def check(proc, expected="ready"):
+        line = proc.stdout.readline().strip()
+        assert line == expected, f"helper said {line!r}; stderr: {proc.stderr.read()}"
+    return check
