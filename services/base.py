@@ -1,0 +1,302 @@
+"""The lifecycle every service shares: configure → connect → loop → shutdown (MagAO-X style).
+
+A service subclasses :class:`Service` and overrides a few hooks:
+
+- ``connect()``: open the input streams; return True when connected (called while NOTCONNECTED).
+- ``step()``: one loop iteration (wait ≤ ~0.2 s on an input, process, write); raise
+  :class:`Disconnected` when an input stops — the base goes NOTCONNECTED and calls ``connect``
+  again.
+- ``shutdown()``: release the hardware/DM channel (policy hold/zero).
+- ``status()``: counters published with the state.
+
+The base does the rest once: a PID lock per named instance, SIGINT/SIGTERM → clean exit within
+the loop's wait (< 2 s), UTC-timestamped logs with a priority on stderr, a status file (JSON,
+atomic) in the run directory published at a bounded rate — what the supervisor and
+``rtfa status`` read — and the seams for ZeroMQ telemetry/control (``services.telemetry`` /
+``services.control``) and sd-notify.
+"""
+from __future__ import annotations
+
+import enum
+import fcntl
+import json
+import os
+import signal
+import sys
+import time
+from datetime import datetime, timezone
+
+PRIORITIES = ("ERROR", "WARNING", "NOTICE", "INFO", "DEBUG")
+
+
+class State(enum.IntEnum):
+    """MagAO-X application state codes."""
+
+    FAILURE = -20
+    ERROR = -10
+    UNINITIALIZED = 0
+    INITIALIZED = 1
+    NODEVICE = 2
+    NOTCONNECTED = 8
+    CONNECTED = 10
+    CONFIGURING = 20
+    OPERATING = 30
+    READY = 35
+    SHUTDOWN = 10000
+
+
+class Disconnected(Exception):
+    """An input stream stopped or vanished: the service goes NOTCONNECTED and reconnects."""
+
+
+class LockError(RuntimeError):
+    """Another live process holds this instance's PID lock."""
+
+
+def utc_stamp(t: float | None = None) -> str:
+    """ISO-8601 UTC timestamp with milliseconds: 2026-12-13T01:23:45.678Z."""
+    t = time.time() if t is None else t
+    return datetime.fromtimestamp(t, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+class Logger:
+    """``<UTC time> <PRIORITY> <name>: <message>`` lines on stderr."""
+
+    def __init__(self, name: str, stream=None):
+        self.name = name
+        self._stream = stream
+
+    def log(self, priority: str, message: str) -> None:
+        if priority not in PRIORITIES:
+            raise ValueError(f"priority {priority!r} is not one of {PRIORITIES}")
+        out = self._stream or sys.stderr
+        out.write(f"{utc_stamp()} {priority} {self.name}: {message}\n")
+        out.flush()
+
+    def error(self, message: str) -> None:
+        self.log("ERROR", message)
+
+    def warning(self, message: str) -> None:
+        self.log("WARNING", message)
+
+    def notice(self, message: str) -> None:
+        self.log("NOTICE", message)
+
+    def info(self, message: str) -> None:
+        self.log("INFO", message)
+
+
+def default_run_dir() -> str:
+    """$XDG_RUNTIME_DIR/rtfa, else /tmp/rtfa-<uid>."""
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg and os.path.isdir(xdg):
+        return os.path.join(xdg, "rtfa")
+    return f"/tmp/rtfa-{os.getuid()}"
+
+
+def run_dir_of(config) -> str:
+    return config.run.run_dir or default_run_dir()
+
+
+def state_dir_of(config) -> str:
+    return config.run.state_dir or os.path.expanduser("~/.local/state/rtfa")
+
+
+def pid_path(run_dir: str, instance: str) -> str:
+    return os.path.join(run_dir, f"{instance}.pid")
+
+
+def status_path(run_dir: str, instance: str) -> str:
+    return os.path.join(run_dir, f"{instance}.status.json")
+
+
+class PidLock:
+    """A PID file per named instance, held with ``flock`` for the process's life.
+
+    A PID file left by a dead process (or whose PID now runs another program) is not locked, so
+    it is taken over; a live holder makes :meth:`acquire` raise :class:`LockError`.
+    """
+
+    def __init__(self, run_dir: str, instance: str):
+        self.path = pid_path(run_dir, instance)
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise LockError(f"instance lock {self.path} is held by live PID "
+                            f"{read_pid(self.path)}; a second instance is refused") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        os.fsync(fd)
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+        os.close(self._fd)
+        self._fd = None
+
+
+def read_pid(path: str) -> int | None:
+    try:
+        with open(path) as f:
+            return int(f.read().split()[0])
+    except (FileNotFoundError, ValueError, IndexError):
+        return None
+
+
+def lock_holder(run_dir: str, instance: str) -> int | None:
+    """PID of the live process holding ``instance``'s lock, or None (free or stale)."""
+    path = pid_path(run_dir, instance)
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return read_pid(path)
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+def write_json_atomic(path: str, payload: dict) -> None:
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(payload, f)
+    os.replace(tmp, path)
+
+
+def read_status(run_dir: str, instance: str) -> dict | None:
+    try:
+        with open(status_path(run_dir, instance)) as f:
+            return json.load(f)
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+class Service:
+    """Base of every rtfa service. Subclasses set ``name`` and override the hooks."""
+
+    name = "service"
+
+    def __init__(self, config, instance: str | None = None):
+        self.config = config
+        self.instance = instance or self.name
+        self.log = Logger(self.instance)
+        self.state = State.UNINITIALIZED
+        self.run_dir = run_dir_of(config)
+        self._lock = PidLock(self.run_dir, self.instance)
+        self._stop = False
+        self._publish_period = 1.0 / config.run.publish_hz
+        self._next_publish = 0.0
+        self.telemetry = None   # a services.telemetry.TelemetryPublisher when configured
+        self.control = None     # a services.control.ControlServer when configured
+
+    # ------------------------------------------------------------------ hooks
+    def connect(self) -> bool:
+        """Open the inputs; True when connected (then the state goes CONNECTED or further)."""
+        return True
+
+    def step(self) -> None:
+        """One loop iteration; must return within ~0.2 s so signals are honoured."""
+        time.sleep(0.1)
+
+    def shutdown(self) -> None:
+        """Release resources (DM channel policy hold/zero)."""
+
+    def status(self) -> dict:
+        """Counters and settings published with the state."""
+        return {}
+
+    # ------------------------------------------------------------------ machinery
+    def set_state(self, state: State) -> None:
+        if state != self.state:
+            self.log.info(f"state {self.state.name} -> {state.name}")
+            self.state = state
+            self.publish(force=True)
+
+    def request_stop(self, *_args) -> None:
+        self._stop = True
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop
+
+    def publish(self, force: bool = False) -> None:
+        """Write the status file (and telemetry) at most ``run.publish_hz`` times a second."""
+        now = time.monotonic()
+        if not force and now < self._next_publish:
+            return
+        self._next_publish = now + self._publish_period
+        payload = {"service": self.name, "instance": self.instance, "pid": os.getpid(),
+                   "state": int(self.state), "state_name": self.state.name,
+                   "time": time.time(), **self.status()}
+        write_json_atomic(status_path(self.run_dir, self.instance), payload)
+        if self.telemetry is not None:
+            self.telemetry.publish("state", payload)
+
+    def run(self) -> int:
+        """Lock, install signal handlers, loop until stopped; the process exit code."""
+        try:
+            self._lock.acquire()
+        except LockError as exc:
+            self.log.error(str(exc))
+            return 3
+        signal.signal(signal.SIGINT, self.request_stop)
+        signal.signal(signal.SIGTERM, self.request_stop)
+        code = 0
+        try:
+            self.set_state(State.INITIALIZED)
+            self.log.notice(f"started, pid {os.getpid()}")
+            while not self._stop:
+                if self.state < State.CONNECTED:
+                    if self.connect():
+                        self.on_connected()
+                    else:
+                        self.set_state(State.NOTCONNECTED)
+                        time.sleep(0.1)
+                else:
+                    try:
+                        self.step()
+                    except Disconnected as exc:
+                        self.log.warning(f"input lost: {exc}")
+                        self.on_disconnected()
+                        self.set_state(State.NOTCONNECTED)
+                if self.control is not None:
+                    self.control.poll(0)
+                self.publish()
+        except Exception as exc:  # noqa: BLE001 - a crash is logged, then FAILURE/exit 1
+            self.log.error(f"{type(exc).__name__}: {exc}")
+            import traceback
+            traceback.print_exc()
+            self.state = State.FAILURE
+            code = 1
+        finally:
+            try:
+                self.shutdown()
+            finally:
+                self.state = State.SHUTDOWN if code == 0 else State.FAILURE
+                self.publish(force=True)
+                self.log.notice("stopped")
+                self._lock.release()
+        return code
+
+    def on_connected(self) -> None:
+        """Called once each time ``connect`` succeeds; default: READY."""
+        self.set_state(State.READY)
+
+    def on_disconnected(self) -> None:
+        """Called when ``step`` raised Disconnected (e.g. open the loop)."""
