@@ -1,0 +1,198 @@
+"""Frame-by-frame accumulation of the Frazin regression, and its solve.
+
+Thread-safety contract
+----------------------
+``add``, ``reset`` and ``snapshot`` mutate or read the accumulator's buffers and must be called
+from one thread (or serialised by the caller); they hold no locks. ``snapshot()`` copies the
+filled rows (a few MB, milliseconds) into an independent :class:`Snapshot` whose ``solve`` may run
+in any other thread while ``add`` continues. ``Accumulator.solve`` is ``snapshot().solve``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtfa.fields import FieldStack
+from rtfa.model import InstrumentModel
+from rtfa.regression import RegressionForm
+from rtfa.solvers import METHODS, EstimateResult, _consistency, solve_rows
+
+
+def _check_real_map(name: str, value, shape) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real numeric array (float or integer), got dtype {arr.dtype}")
+    return arr
+
+
+class Snapshot:
+    """An independent copy of accumulated frames, solvable in any thread."""
+
+    def __init__(self, model: InstrumentModel, basis: np.ndarray, form: RegressionForm, rows, y,
+                 model_intensity, weighting: bool, rejected: int):
+        self.model, self.basis, self.form = model, basis, form
+        self.rows, self.y, self.model_intensity = rows, y, model_intensity
+        self.weighting, self.rejected = weighting, rejected
+
+    @property
+    def frames(self) -> int:
+        return self.rows.shape[1]
+
+    def min_frames(self, method: str) -> int:
+        """Fewest frames ``method`` needs."""
+        return self.form.min_frames(method, self.model.n_pixels)
+
+    def solve(self, method: str = "joint", pixel: int | None = None) -> EstimateResult:
+        """Estimate the NCPA from the copied frames.
+
+        Parameters
+        ----------
+        method : "PL" (one pixel alone; ``pixel`` is its row-major index in the search box,
+            default the centre), "AL" (mean of all pixels' PL estimates) or "joint".
+        """
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        need = self.min_frames(method)
+        if self.frames < need:
+            raise ValueError(f"solve(method={method!r}) needs at least {need} frames, got {self.frames}")
+        n_pix = self.model.n_pixels
+        if pixel is not None and not 0 <= int(pixel) < n_pix:
+            raise ValueError(f"pixel must be in [0, {n_pix}), got {pixel!r}")
+        form = self.form
+        x, x_pix, cond, residual, under = solve_rows(form, self.rows, self.y, self.model_intensity, method,
+                                                     self.weighting, pixel)
+        a = x[form.linear_columns]
+        coefficients = np.real(a).astype(np.float64)
+        phase = np.tensordot(coefficients, self.basis, axes=1)
+        complex_kw = {}
+        if form.form == "complex":
+            complex_kw = {"complex_coefficients": a.astype(np.complex128),
+                          "log_amplitude": -np.tensordot(np.imag(a), self.basis, axes=1)}
+        planet_kw = {}
+        if form.planet:
+            flux = float(np.real(x[form.planet_column]))
+            size = self.model.region_size
+            planet_kw = {"planet_flux": flux, "planet_photons": flux * self.model.star_photons,
+                         "planet_flux_per_pixel": np.real(x_pix[:, form.planet_column]).reshape(size, size)}
+        return EstimateResult(
+            coefficients=coefficients,
+            phase=phase,
+            method=method,
+            form=form.form,
+            frames=self.frames,
+            condition_number=cond,
+            residual_rms=residual,
+            consistency=_consistency(form, x),
+            pixel_coefficients=None if method == "joint" else np.real(x_pix[:, form.linear_columns]),
+            underdetermined=under,
+            unknowns=x_pix if method == "PL" else x,
+            **complex_kw,
+            **planet_kw,
+        )
+
+
+class Accumulator:
+    """Accumulates the Frazin regression y = I - A = h . x frame by frame (paper Eqs. 3-8).
+
+    Parameters
+    ----------
+    model : the instrument model.
+    basis : (K, N, N) search modes psi_k, rad per unit coefficient (no orthogonality needed).
+    planet : (dy, dx) in lambda/D for the FA model's u^2 i_p column; None for the RTFA (Eq. 8).
+    form : "phase" (real, fast; default) or "complex" (the paper's x with its consistency checks).
+    quadratic : keep the product unknowns (False: the paper's future-work linear-only trade-off).
+    second_order : keep the second-order field term -phi_u^2/2 (phase form).
+    weighting : photon-noise weights 1 / max(I_model, 1) (iteratively reweighted at solve time).
+    max_frames : capacity; ``add`` raises once full (solve, then ``reset``).
+
+    Attributes
+    ----------
+    frames : frames accumulated. rejected : frames refused as non-finite since the last reset.
+    n_unknowns : length of x.
+    """
+
+    def __init__(self, model: InstrumentModel, basis, planet=None, form: str = "phase", quadratic: bool = True,
+                 second_order: bool = False, weighting: bool = False, max_frames: int = 1000):
+        self.model = model
+        self.basis = model.check_basis(basis)
+        if int(max_frames) != max_frames or max_frames < 1:
+            raise ValueError(f"max_frames must be a positive integer, got {max_frames!r}")
+        self.planet = None if planet is None else tuple(float(v) for v in planet)
+        self.form = RegressionForm(len(self.basis), form, self.planet is not None, quadratic, second_order)
+        tilt = None if self.planet is None else model.planet_tilt(self.planet)
+        self.fields = FieldStack(model, self.form.modulators(self.basis, tilt))
+        self.weighting = bool(weighting)
+        self.max_frames = int(max_frames)
+        n_pix = model.n_pixels
+        self._rows = np.zeros((n_pix, self.max_frames, self.form.n_unknowns), self.form.dtype)
+        self._y = np.zeros((n_pix, self.max_frames), np.float32)
+        self._model_intensity = np.zeros((n_pix, self.max_frames), np.float32)
+        self._scratch = self.form.allocate(n_pix)
+        self._region = np.empty((model.region_size, model.region_size))
+        self.frames = 0
+        self.rejected = 0
+
+    @property
+    def n_unknowns(self) -> int:
+        return self.form.n_unknowns
+
+    def add(self, wfs_phase, frame) -> bool:
+        """Add one frame pair; returns False (and counts it in ``rejected``) if it was non-finite.
+
+        Parameters
+        ----------
+        wfs_phase : (N, N) AO residual phase phi_r measured by the WFS, rad.
+        frame : camera_shape science frame, photons per pixel.
+        """
+        phase = _check_real_map("wfs_phase", wfs_phase, self.model.pupil.shape)
+        image = _check_real_map("frame", frame, self.model.camera_shape)
+        if self.frames >= self.max_frames:
+            raise RuntimeError(f"accumulator is full (max_frames={self.max_frames}): solve, then reset()")
+        if not (np.isfinite(phase).all() and np.isfinite(image).all()):
+            self.rejected += 1
+            return False
+        t = self.frames
+        fields = self.fields.compute(phase)
+        e0 = fields[0]
+        intensity = self._model_intensity[:, t]
+        np.multiply(e0.real, e0.real, out=intensity)
+        intensity += e0.imag * e0.imag
+        np.copyto(self._region, image[self.model.region])
+        np.subtract(self._region.reshape(-1), intensity, out=self._y[:, t], casting="same_kind")
+        self.form.fill(fields, self._rows[:, t, :], self._scratch)
+        self.frames = t + 1
+        return True
+
+    def reset(self) -> None:
+        """Forget all frames (after a DM update) and the rejection count."""
+        self.frames = 0
+        self.rejected = 0
+
+    def snapshot(self) -> Snapshot:
+        """Copy the accumulated frames into an independent, solvable :class:`Snapshot`."""
+        t = self.frames
+        return Snapshot(self.model, self.basis, self.form, self._rows[:, :t].copy(), self._y[:, :t].copy(),
+                        self._model_intensity[:, :t].copy(), self.weighting, self.rejected)
+
+    def min_frames(self, method: str) -> int:
+        """Fewest frames ``method`` needs."""
+        return self.form.min_frames(method, self.model.n_pixels)
+
+    def solve(self, method: str = "joint", pixel: int | None = None) -> EstimateResult:
+        """Estimate the NCPA from the frames so far (see :meth:`Snapshot.solve`)."""
+        return self.snapshot().solve(method, pixel)
+
+
+def estimate(model: InstrumentModel, basis, wfs_phases, frames, method: str = "joint", planet=None,
+             **accumulator_options) -> EstimateResult:
+    """Batch wrapper: accumulate (T, N, N) WFS phases and (T, rows, cols) frames, then solve."""
+    wfs_phases, frames = np.asarray(wfs_phases), np.asarray(frames)
+    if wfs_phases.ndim != 3 or frames.ndim != 3 or len(wfs_phases) != len(frames):
+        raise ValueError(f"wfs_phases (T, N, N) and frames (T, rows, cols) must pair up, got shapes "
+                         f"{wfs_phases.shape} and {frames.shape}")
+    acc = Accumulator(model, basis, planet=planet, max_frames=max(len(frames), 1), **accumulator_options)
+    for phase, frame in zip(wfs_phases, frames):
+        acc.add(phase, frame)
+    return acc.solve(method)

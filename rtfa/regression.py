@@ -1,0 +1,130 @@
+"""The linear regression y = I - A = h . x of the Frazin model (paper Eqs. 1 and 3-8).
+
+With E = E_0 + i sum_k a_k E_k (first order in the NCPA phi_u = sum_k a_k psi_k):
+
+- ``form="complex"`` is exactly the paper's system: x = [u^2; a; a*; {a_k* a_l}], 1 + 2K + K^2
+  complex unknowns, h = [i_p, conj(b_k), b_k, C_kl] with b_k = -i E_0 conj(E_k) and
+  C_kl = conj(E_k) E_l. Re(a) is the phase, -Im(a) the log-amplitude.
+- ``form="phase"`` is its real, phase-only reduction: x = [u^2; a_k; a_k a_l (k <= l)],
+  1 + K + K(K+1)/2 real unknowns, h = [i_p, 2 Re(i conj(E_0) E_k), (2 - d_kl) Re(conj(E_k) E_l)].
+- ``quadratic=False`` drops the product block; ``second_order=True`` (phase form) keeps the
+  -phi_u^2/2 field term, which adds -(2 - d_kl) Re(conj(E_0) E_kl), E_kl = Cc{P e^{i phi_r} psi_k psi_l},
+  to the product columns (same unknowns).
+- ``planet=None`` is the RTFA (paper Eq. 8): no i_p column, no u^2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FORMS = ("phase", "complex")
+
+
+class RegressionForm:
+    """Column layout of h and the modulator stack it needs; builds one frame's rows.
+
+    Parameters
+    ----------
+    n_modes : K, the number of search modes.
+    form : "phase" or "complex".
+    planet : True when the FA's planet column u^2 i_p is modelled.
+    quadratic : keep the product unknowns.
+    second_order : keep the second-order field term (phase form only).
+
+    Attributes
+    ----------
+    n_unknowns : length of x.
+    planet_column, linear_columns, conjugate_columns, product_columns : indices into x.
+    products : (n_products, 2) mode index pairs (k, l) of the product unknowns.
+    """
+
+    def __init__(self, n_modes: int, form: str = "phase", planet: bool = False, quadratic: bool = True,
+                 second_order: bool = False):
+        if form not in FORMS:
+            raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+        if second_order and form != "phase":
+            raise ValueError("second_order=True needs form='phase': the -phi_u^2/2 term gives products "
+                             "a_k a_l that do not fit the complex form's a_k* a_l unknowns")
+        if second_order and not quadratic:
+            raise ValueError("second_order=True needs quadratic=True (it modifies the product columns)")
+        k = int(n_modes)
+        self.n_modes, self.form, self.planet = k, form, bool(planet)
+        self.quadratic, self.second_order = bool(quadratic), bool(second_order)
+        self.dtype = np.float32 if form == "phase" else np.complex64
+        if form == "phase":
+            pairs = np.array(np.triu_indices(k)).T if quadratic else np.empty((0, 2), int)
+        else:
+            pairs = np.array(np.indices((k, k)).reshape(2, -1)).T if quadratic else np.empty((0, 2), int)
+        self.products = pairs
+        start = 1 if self.planet else 0
+        self.planet_column = 0 if self.planet else None
+        self.linear_columns = np.arange(start, start + k)
+        start += k
+        if form == "complex":
+            self.conjugate_columns = np.arange(start, start + k)
+            start += k
+        else:
+            self.conjugate_columns = None
+        self.product_columns = np.arange(start, start + len(pairs))
+        self.n_unknowns = start + len(pairs)
+        # Field stack layout: [E_0, E_1..E_K, (E_planet), (E_kl for the second-order term)].
+        self.planet_field = k + 1 if self.planet else None
+        self._second_fields = np.arange(k + 1 + self.planet, k + 1 + self.planet + len(pairs))
+        self._weights = np.where(pairs[:, 0] == pairs[:, 1], 1.0, 2.0).astype(np.float32)[:, None]
+
+    def modulators(self, basis: np.ndarray, planet_tilt: np.ndarray | None) -> np.ndarray:
+        """(F, N, N) pupil modulators for :class:`rtfa.fields.FieldStack` in the layout above."""
+        stack = [np.ones_like(basis[0]), *basis]
+        if self.planet:
+            stack.append(planet_tilt)
+        if self.second_order:
+            stack.extend(basis[k] * basis[l] for k, l in self.products)
+        return np.stack(stack).astype(np.complex128)
+
+    def allocate(self, n_pixels: int) -> dict:
+        """Scratch buffers for :meth:`fill` (allocated once per accumulator)."""
+        n_p = len(self.products)
+        return {
+            "left": np.empty((n_p, n_pixels), np.complex64),
+            "right": np.empty((n_p, n_pixels), np.complex64),
+            "linear": np.empty((self.n_modes, n_pixels), np.complex64),
+        }
+
+    def fill(self, fields: np.ndarray, out: np.ndarray, scratch: dict) -> None:
+        """Write one frame's rows h (n_pixels, n_unknowns) into ``out`` from fields (F, n_pixels)."""
+        k = self.n_modes
+        e0, modes = fields[0], fields[1 : k + 1]
+        linear = scratch["linear"]
+        # i conj(E_0) E_k; in the complex form this is conj(b_k) and its conjugate is b_k.
+        np.multiply(modes, np.conj(e0), out=linear)
+        linear *= 1j
+        if self.planet:
+            out[:, self.planet_column] = np.abs(fields[self.planet_field]) ** 2
+        if self.form == "phase":
+            out[:, self.linear_columns] = (2 * linear.real).T
+        else:
+            out[:, self.linear_columns] = linear.T
+            out[:, self.conjugate_columns] = np.conj(linear).T
+        if not self.quadratic:
+            return
+        left, right = scratch["left"], scratch["right"]
+        np.take(modes, self.products[:, 0], axis=0, out=left)
+        np.take(modes, self.products[:, 1], axis=0, out=right)
+        np.conjugate(left, out=left)
+        np.multiply(left, right, out=left)  # conj(E_k) E_l
+        if self.form == "complex":
+            out[:, self.product_columns] = left.T
+            return
+        if self.second_order:
+            np.take(fields, self._second_fields, axis=0, out=right)
+            right *= np.conj(e0)  # conj(E_0) E_kl
+            np.subtract(left, right, out=left)
+        out[:, self.product_columns] = (self._weights * left.real).T
+
+    def min_frames(self, method: str, n_pixels: int) -> int:
+        """Fewest frames a solver needs: PL/AL are minimum-norm (any T >= 1); the joint solve
+        needs at least as many equations as unknowns (common x plus one u^2 per pixel)."""
+        if method in ("PL", "AL"):
+            return 1
+        common = self.n_unknowns - self.planet
+        return int(np.ceil(common / n_pixels)) + self.planet

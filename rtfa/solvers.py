@@ -1,0 +1,198 @@
+"""Solvers of the accumulated regression: PL (per pixel), AL (pixel average) and joint.
+
+All three start from the per-pixel augmented normal matrices ``M_p = [H_p, y_p]^H [H_p, y_p]``
+(one batched matrix product over the stored rows), after scaling every column of H to unit rms
+over the whole batch (equilibration; the joint normal matrix stays the sum over pixels).
+
+- PL: each pixel alone, minimum-norm least squares (paper Sec. 2). Computed as the ridge limit
+  ``(G + eps * mean(diag G) I)^-1 H^H y`` with eps = 1e-10 on the equilibrated columns, which is
+  the minimum-norm solution up to a relative 1e-10 and stays defined when T < n_unknowns.
+- AL: the mean over the region's pixels of the PL solutions (paper Sec. 2).
+- joint: one common a (and products) for all pixels, with one u^2 per pixel eliminated by the
+  Schur complement, so the system solved is only n_unknowns - 1 wide.
+- weighting: iteratively reweighted least squares for photon noise: an unweighted solve gives
+  I_model = A + h.x, then every row is weighted by 1 / max(I_model, 1) and solved again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import solve_triangular
+
+from rtfa.regression import RegressionForm
+
+METHODS = ("PL", "AL", "joint")
+RIDGE = 1e-10
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """One solve of the accumulated frames.
+
+    Attributes
+    ----------
+    coefficients : (K,) estimated phase coefficients Re(a), rad per unit basis mode.
+    phase : (N, N) estimated NCPA phase sum_k coefficients_k psi_k, rad.
+    complex_coefficients : (K,) complex a (form="complex"; Im(a) = -log-amplitude), else None.
+    log_amplitude : (N, N) estimated log-amplitude -sum_k Im(a_k) psi_k (complex form), else None.
+    planet_flux : common planet/star contrast u^2 (the i_p column is computed with the star's
+        photometry), or None without a planet column. PL/AL/joint combine the per-pixel values
+        weighted by sum_t i_p^2 (their information).
+    planet_photons : planet_flux times the model's star photons per frame, or None.
+    planet_flux_per_pixel : (S, S) per-pixel u^2 over the search box, or None.
+    pixel_coefficients : (S*S, K) per-pixel Re(a) for PL/AL, else None.
+    condition_number : cond of the equilibrated system solved (joint: exact, of the Schur-reduced
+        system; PL/AL: max over pixels of the Cholesky-diagonal estimate, a lower bound).
+    residual_rms : rms of y - H x over all rows, photons per pixel per frame (unweighted).
+    consistency : checks that can fail, all relative (None where the form makes them hold by
+        construction): ``conjugate_mismatch`` |x_a* - conj(x_a)| / |x_a|, ``planet_imaginary``
+        |Im u^2| / |u^2|, ``diagonal_imaginary`` max |Im x_kk| / max |x_kk|, and
+        ``product_mismatch`` |x_products - a_k* a_l| / |x_products| (the quadratic block against
+        the linear estimate).
+    underdetermined : True when some solved system had fewer equations than unknowns
+        (PL/AL at T < n_unknowns): the estimate is then the minimum-norm one.
+    """
+
+    coefficients: np.ndarray
+    phase: np.ndarray
+    method: str
+    form: str
+    frames: int
+    condition_number: float
+    residual_rms: float
+    consistency: dict = field(default_factory=dict)
+    complex_coefficients: np.ndarray | None = None
+    log_amplitude: np.ndarray | None = None
+    planet_flux: float | None = None
+    planet_photons: float | None = None
+    planet_flux_per_pixel: np.ndarray | None = None
+    pixel_coefficients: np.ndarray | None = None
+    underdetermined: bool = False
+    unknowns: np.ndarray | None = None
+    """The full solved x (complex for form='complex'); per pixel (S*S, n) for PL."""
+
+
+def _normal_matrices(rows: np.ndarray, y: np.ndarray, scale: np.ndarray, weights: np.ndarray | None):
+    """Per-pixel augmented normal matrices (P, U+1, U+1) of the equilibrated, weighted rows."""
+    dtype = np.complex128 if np.iscomplexobj(rows) else np.float64
+    p, t, u = rows.shape
+    aug = np.empty((p, t, u + 1), dtype)
+    np.divide(rows, scale, out=aug[..., :u])
+    aug[..., u] = y
+    if weights is not None:
+        aug *= np.sqrt(weights)[..., np.newaxis]
+    return np.matmul(np.conj(aug.transpose(0, 2, 1)), aug)
+
+
+def _ridge_solve(gram: np.ndarray, rhs: np.ndarray):
+    """Solve (G + ridge) x = rhs for a stack (..., U, U); returns x and cond estimates of H."""
+    u = gram.shape[-1]
+    level = np.real(np.trace(gram, axis1=-2, axis2=-1)) / u
+    level = np.where(level > 0, level, 1.0)
+    reg = gram + (RIDGE * level)[..., None, None] * np.eye(u)
+    chol = np.linalg.cholesky(reg)
+    z = solve_triangular(chol, rhs[..., None], lower=True)
+    x = solve_triangular(np.conj(np.swapaxes(chol, -1, -2)), z, lower=False)[..., 0]
+    diag = np.abs(np.diagonal(chol, axis1=-2, axis2=-1))
+    return x, diag.max(axis=-1) / diag.min(axis=-1)
+
+
+def _residual_ms(aug_gram: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Sum of squared residuals ||y - H x||^2 per pixel from augmented normal matrices."""
+    u = aug_gram.shape[-1] - 1
+    g, r, yy = aug_gram[..., :u, :u], aug_gram[..., :u, u], aug_gram[..., u, u]
+    quad = np.einsum("...i,...ij,...j->...", np.conj(x), g, x)
+    return np.maximum(np.real(yy - 2 * np.real(np.einsum("...i,...i->...", np.conj(x), r)) + quad), 0.0)
+
+
+def _solve_pixels(aug: np.ndarray):
+    u = aug.shape[-1] - 1
+    return _ridge_solve(aug[:, :u, :u], aug[:, :u, u])
+
+
+def _solve_joint(aug: np.ndarray, planet: int | None):
+    """Common x with per-pixel planet terms eliminated; returns (x per pixel (P, U), cond)."""
+    u = aug.shape[-1] - 1
+    g, r = aug[:, :u, :u], aug[:, :u, u]
+    if planet is None:
+        gram, rhs = g.sum(axis=0), r.sum(axis=0)
+        common = np.arange(u)
+    else:
+        common = np.delete(np.arange(u), planet)
+        pp = np.real(g[:, planet, planet])
+        pp_safe = np.where(pp > 0, pp, np.inf)
+        cross = g[:, common, planet]  # (P, Uc) = H_c^H p
+        gc = g[:, common[:, None], common[None, :]]
+        gram = (gc - cross[:, :, None] * np.conj(cross)[:, None, :] / pp_safe[:, None, None]).sum(axis=0)
+        rhs = (r[:, common] - cross * (r[:, planet] / pp_safe)[:, None]).sum(axis=0)
+    eig = np.linalg.eigvalsh(gram)
+    x_common, _ = _ridge_solve(gram, rhs)
+    cond = float(np.sqrt(max(eig[-1], 0.0) / eig[0])) if eig[0] > 0 else float("inf")
+    x = np.zeros((aug.shape[0], u), dtype=np.result_type(aug.dtype, x_common.dtype))
+    x[:, common] = x_common
+    if planet is not None:
+        x[:, planet] = (r[:, planet] - np.einsum("pi,i->p", np.conj(cross), x_common)) / pp_safe
+    return x, cond
+
+
+def _consistency(form: RegressionForm, x: np.ndarray) -> dict:
+    """Relative consistency checks of one solved x (see EstimateResult.consistency)."""
+    a = x[form.linear_columns]
+    norm_a = max(np.linalg.norm(a), np.finfo(float).tiny)
+    out = {"conjugate_mismatch": None, "planet_imaginary": None, "diagonal_imaginary": None,
+           "product_mismatch": None}
+    if form.form == "complex":
+        out["conjugate_mismatch"] = float(np.linalg.norm(x[form.conjugate_columns] - np.conj(a)) / norm_a)
+        if form.planet:
+            u2 = x[form.planet_column]
+            out["planet_imaginary"] = float(abs(u2.imag) / max(abs(u2), np.finfo(float).tiny))
+    if form.quadratic:
+        prod = x[form.product_columns]
+        k, l = form.products[:, 0], form.products[:, 1]
+        expected = np.conj(a[k]) * a[l]
+        out["product_mismatch"] = float(np.linalg.norm(prod - expected) / max(np.linalg.norm(prod), np.finfo(float).tiny))
+        if form.form == "complex":
+            diag = prod[k == l]
+            out["diagonal_imaginary"] = float(np.max(np.abs(diag.imag)) / max(np.max(np.abs(diag)), np.finfo(float).tiny))
+    return out
+
+
+def solve_rows(form: RegressionForm, rows: np.ndarray, y: np.ndarray, model_intensity: np.ndarray,
+               method: str, weighting: bool = False, pixel: int | None = None):
+    """Solve stored rows (P, T, U), y (P, T) and A (P, T) by ``method``.
+
+    Returns (x, x_per_pixel, cond, residual_rms, underdetermined): x the reported (U,) unknowns
+    in physical units, x_per_pixel (P, U).
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    n_pix, frames, n_unk = rows.shape
+    scale = np.sqrt(np.mean(np.abs(rows.astype(np.float64 if form.form == "phase" else np.complex128)) ** 2,
+                            axis=(0, 1)))
+    scale = np.where(scale > 0, scale, 1.0)
+    aug_plain = _normal_matrices(rows, y, scale, None)
+
+    def run(aug):
+        if method == "joint":
+            return _solve_joint(aug, form.planet_column)
+        x, cond = _solve_pixels(aug)
+        return x, float(cond.max())
+
+    x_pix, cond = run(aug_plain)
+    if weighting:
+        predicted = model_intensity + np.real(np.einsum("ptu,pu->pt", rows / scale, x_pix))
+        x_pix, cond = run(_normal_matrices(rows, y, scale, 1.0 / np.maximum(predicted, 1.0)))
+    residual = float(np.sqrt(_residual_ms(aug_plain, x_pix).sum() / (n_pix * frames)))
+    x_pix = x_pix / scale
+    if method == "PL":
+        x = x_pix[n_pix // 2 if pixel is None else pixel]
+    else:
+        x = x_pix.mean(axis=0)
+    if form.planet:
+        info = np.real(aug_plain[:, form.planet_column, form.planet_column])
+        x = x.copy()
+        x[form.planet_column] = np.sum(info * x_pix[:, form.planet_column]) / np.sum(info)
+    underdetermined = method != "joint" and frames < n_unk
+    return x, x_pix, cond, residual, underdetermined
