@@ -1,0 +1,148 @@
+"""PL, AL and joint solves on exact synthetic frames (no simulator), both forms."""
+
+import numpy as np
+import pytest
+
+import rtfa
+from rtfa.regression import RegressionForm
+from rtfa.solvers import _consistency
+
+from conftest import TRUE_A, relative_error
+
+
+def accumulate(model, basis, run, frames=300, **options):
+    residuals, images = run
+    acc = rtfa.Accumulator(model, basis, max_frames=frames, **options)
+    for phase, image in zip(residuals[:frames], images[:frames]):
+        assert acc.add(phase, image)
+    return acc
+
+
+@pytest.fixture(scope="module")
+def phase_acc(model, basis, run):
+    return accumulate(model, basis, run)
+
+
+@pytest.fixture(scope="module")
+def second_order_acc(model, basis, run):
+    return accumulate(model, basis, run, second_order=True)
+
+
+@pytest.mark.parametrize("method", ["PL", "AL", "joint"])
+def test_rtfa_phase_form_recovers_coefficients(phase_acc, method):
+    res = phase_acc.solve(method)
+    # The first-order (paper) model biases the estimate by ~the NCPA rms (0.076 rad here).
+    assert relative_error(res.coefficients, TRUE_A) < 0.05
+    assert res.planet_flux is None and res.frames == 300 and res.method == method
+    assert np.isfinite(res.condition_number) and res.condition_number >= 1
+    assert res.phase.shape == (64, 64)
+    np.testing.assert_allclose(res.phase, np.tensordot(res.coefficients, phase_acc.basis, axes=1))
+
+
+def test_second_order_term_removes_most_of_the_bias(phase_acc, second_order_acc):
+    for method in ("AL", "joint"):
+        first = relative_error(phase_acc.solve(method).coefficients, TRUE_A)
+        second = relative_error(second_order_acc.solve(method).coefficients, TRUE_A)
+        assert second < 0.012 and second < 0.6 * first
+
+
+def test_joint_is_at_least_as_accurate_as_al(second_order_acc):
+    al = relative_error(second_order_acc.solve("AL").coefficients, TRUE_A)
+    joint = relative_error(second_order_acc.solve("joint").coefficients, TRUE_A)
+    assert joint <= al * 1.05
+
+
+def test_complex_form_is_the_papers_system_and_self_consistent(model, basis, run, phase_acc):
+    acc = accumulate(model, basis, run, frames=200, form="complex")
+    assert acc.n_unknowns == 2 * 4 + 16
+    res = acc.solve("AL")
+    assert res.form == "complex" and res.complex_coefficients.dtype == np.complex128
+    assert relative_error(res.coefficients, TRUE_A) < 0.05
+    c = res.consistency
+    assert c["conjugate_mismatch"] < 1e-3 and c["diagonal_imaginary"] < 1e-3
+    assert c["product_mismatch"] < 0.5
+    # A phase-only NCPA: the log-amplitude part is small compared with the phase.
+    assert np.linalg.norm(res.complex_coefficients.imag) < 0.2 * np.linalg.norm(TRUE_A)
+
+
+def test_consistency_checks_can_fail():
+    form = RegressionForm(2, "complex", planet=True)
+    a = np.array([0.1 + 0.01j, -0.05])
+    good = np.concatenate([[1e-6], a, np.conj(a), [np.conj(a[k]) * a[l] for k, l in form.products]])
+    checks = _consistency(form, good)
+    assert max(checks.values()) < 1e-12
+    bad = good.copy()
+    bad[form.conjugate_columns] *= -1
+    bad[form.planet_column] = 1e-6 + 1e-6j
+    bad[form.product_columns[0]] += 0.05j
+    checks = _consistency(form, bad)
+    assert checks["conjugate_mismatch"] > 1 and checks["planet_imaginary"] > 0.5
+    assert checks["diagonal_imaginary"] > 0.5 and checks["product_mismatch"] > 0.1
+
+
+def test_log_amplitude_sign(bench, basis, model):
+    """A pure amplitude aberration P e^{chi}: the complex form returns Im(a) = -chi."""
+    residuals = bench.residual_phases(150)
+    chi = np.array([0.0, 0.03, 0.0, -0.02])
+    field = bench.amplitude * bench.pupil * np.exp(1j * residuals + np.tensordot(chi, basis, axes=1))
+    images = np.abs(bench.imager.forward(field)) ** 2
+    res = rtfa.estimate(model, basis, residuals, images, method="joint", form="complex")
+    assert relative_error(-res.complex_coefficients.imag, chi) < 0.05
+    assert np.abs(res.coefficients).max() < 0.05 * np.abs(chi).max()
+    np.testing.assert_allclose(res.log_amplitude, np.tensordot(-res.complex_coefficients.imag, basis, axes=1))
+
+
+def test_linear_only_form(model, basis, run):
+    acc = accumulate(model, basis, run, frames=200, quadratic=False)
+    assert acc.n_unknowns == 4
+    res = acc.solve("joint")
+    assert relative_error(res.coefficients, TRUE_A) < 0.25
+    assert res.consistency["product_mismatch"] is None
+
+
+def test_pl_is_minimum_norm_when_underdetermined(phase_acc, model, basis, run):
+    acc = accumulate(model, basis, run, frames=5)
+    assert acc.n_unknowns == 14
+    res = acc.solve("PL")
+    assert res.underdetermined and np.all(np.isfinite(res.coefficients))
+    with pytest.raises(ValueError, match="pixel"):
+        acc.solve("PL", pixel=169)
+    # Minimum-norm: the per-pixel solution lies in the row space of that pixel's rows.
+    rows = acc.snapshot().rows[model.n_pixels // 2].astype(np.float64)
+    scale = np.sqrt(np.mean(np.abs(acc.snapshot().rows.astype(np.float64)) ** 2, axis=(0, 1)))
+    scaled_x = res.unknowns[model.n_pixels // 2] * scale
+    projector = np.linalg.pinv(rows / scale) @ (rows / scale)
+    assert relative_error(projector @ scaled_x, scaled_x) < 1e-4
+
+
+def test_photon_noise_weighting(bench, basis, model, run):
+    residuals, images = run
+    noisy = np.random.default_rng(5).poisson(images[:300] * 1e-4).astype(float) / 1e-4
+    plain = rtfa.estimate(model, basis, residuals[:300], noisy, method="joint")
+    weighted = rtfa.estimate(model, basis, residuals[:300], noisy, method="joint", weighting=True)
+    assert relative_error(weighted.coefficients, TRUE_A) < 0.08
+    assert relative_error(weighted.coefficients, TRUE_A) < relative_error(plain.coefficients, TRUE_A) + 0.02
+
+
+def test_fa_planet_column_recovers_contrast(bench, basis, model):
+    residuals = bench.residual_phases(300)
+    planet, contrast = (0.0, 3.5), 1e-4
+    ncpa = np.tensordot(TRUE_A, basis, axes=1)
+    images = bench.frames(residuals, ncpa, planet=planet, contrast=contrast)
+    res = rtfa.estimate(model, basis, residuals, images, method="joint", planet=planet, second_order=True)
+    assert abs(res.planet_flux / contrast - 1) < 0.02
+    assert res.planet_photons == pytest.approx(res.planet_flux * bench.star_photons)
+    assert res.planet_flux_per_pixel.shape == (13, 13)
+    assert relative_error(res.coefficients, TRUE_A) < 0.02
+
+
+def test_snapshot_is_independent_of_later_adds(model, basis, run):
+    residuals, images = run
+    acc = accumulate(model, basis, run, frames=60)
+    snap = acc.snapshot()
+    before = snap.solve("joint").coefficients
+    acc.reset()
+    for phase, image in zip(residuals[100:160], images[100:160]):
+        acc.add(phase, image)
+    np.testing.assert_array_equal(snap.solve("joint").coefficients, before)
+    assert not np.allclose(acc.solve("joint").coefficients, before)
