@@ -665,17 +665,22 @@ class Reader:
         except Exception:
             pass
 
-    def read(self, timeout: float = 1.0, out: np.ndarray | None = None):
+    def read(self, timeout: float = 1.0, out: np.ndarray | None = None, spin: float = 0.0):
         """The next unread frame (a copy, or ``out`` filled) and its FrameInfo.
 
-        Raises TimeoutError naming the stream and the wait when no frame came within
-        ``timeout`` seconds, StreamChangedError when the stream was re-created with another
-        shape or dtype.
+        ``spin`` (s) polls the stream that long before sleeping on the semaphore: it trades a
+        busy CPU for a lower wake-up latency. Raises TimeoutError naming the stream and the
+        wait when no frame came within ``timeout`` seconds, StreamChangedError when the stream
+        was re-created with another shape or dtype.
         """
         out = _output_buffer(self._stream, out)
-        deadline = time.monotonic() + timeout
+        now = time.monotonic()
+        deadline = now + timeout
+        spin_until = now + min(spin, timeout)
         while True:
             info = self._try_read(out)
+            while info is None and time.monotonic() < spin_until:
+                info = self._try_read(out)
             if info is not None:
                 info.lost = self._pending_lost
                 info.relinked = self._relinked

@@ -34,7 +34,8 @@ def test_three_readers_get_every_frame_at_1khz_for_10s(shm, spawn, expect_line):
 
 
 @pytest.mark.timeout(60)
-def test_paused_reader_loses_nothing_within_ring_and_counts_loss_beyond(shm, spawn, expect_line):
+def test_paused_reader_loses_nothing_within_ring_and_counts_loss_beyond(
+        shm, spawn, expect_line):
     ring = 64
     s = Stream.create("pause", shape=(64, 64), ring=ring)
     r = s.reader()
@@ -102,7 +103,8 @@ def test_readers_relink_after_writer_sigkill_and_restart(shm, spawn, expect_line
 
 
 @pytest.mark.timeout(60)
-def test_sigkilled_reader_slot_is_reclaimed_and_full_slots_fail_clearly(shm, spawn, expect_line):
+def test_sigkilled_reader_slot_is_reclaimed_and_full_slots_fail_clearly(
+        shm, spawn, expect_line):
     s = Stream.create("few", shape=(4,), semaphores=2)
     child = spawn("reader", "few", "--count", 0, "--hold")
     expect_line(child)
