@@ -126,9 +126,11 @@ class Accumulator:
         self.weighting = bool(weighting)
         self.max_frames = int(max_frames)
         n_pix = model.n_pixels
-        self._rows = np.zeros((n_pix, self.max_frames, self.form.n_unknowns), self.form.dtype)
-        self._y = np.zeros((n_pix, self.max_frames), np.float32)
-        self._model_intensity = np.zeros((n_pix, self.max_frames), np.float32)
+        # Frame-major storage: one frame's rows are one contiguous block (float32 / complex64:
+        # ~1e-7 relative, far below photon noise; the solvers accumulate in double precision).
+        self._rows = np.zeros((self.max_frames, n_pix, self.form.n_unknowns), self.form.dtype)
+        self._y = np.zeros((self.max_frames, n_pix), np.float32)
+        self._model_intensity = np.zeros((self.max_frames, n_pix), np.float32)
         self._scratch = self.form.allocate(n_pix)
         self._region = np.empty((model.region_size, model.region_size))
         self.frames = 0
@@ -156,12 +158,12 @@ class Accumulator:
         t = self.frames
         fields = self.fields.compute(phase)
         e0 = fields[0]
-        intensity = self._model_intensity[:, t]
+        intensity = self._model_intensity[t]
         np.multiply(e0.real, e0.real, out=intensity)
         intensity += e0.imag * e0.imag
         np.copyto(self._region, image[self.model.region])
-        np.subtract(self._region.reshape(-1), intensity, out=self._y[:, t], casting="same_kind")
-        self.form.fill(fields, self._rows[:, t, :], self._scratch)
+        np.subtract(self._region.reshape(-1), intensity, out=self._y[t], casting="same_kind")
+        self.form.fill(fields, self._rows[t], self._scratch)
         self.frames = t + 1
         return True
 
@@ -173,8 +175,8 @@ class Accumulator:
     def snapshot(self) -> Snapshot:
         """Copy the accumulated frames into an independent, solvable :class:`Snapshot`."""
         t = self.frames
-        return Snapshot(self.model, self.basis, self.form, self._rows[:, :t].copy(), self._y[:, :t].copy(),
-                        self._model_intensity[:, :t].copy(), self.weighting, self.rejected)
+        return Snapshot(self.model, self.basis, self.form, self._rows[:t].transpose(1, 0, 2).copy(),
+                        self._y[:t].T.copy(), self._model_intensity[:t].T.copy(), self.weighting, self.rejected)
 
     def min_frames(self, method: str) -> int:
         """Fewest frames ``method`` needs."""

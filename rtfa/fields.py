@@ -53,6 +53,8 @@ class FieldStack:
         self._cols_matrix = imager.mft.cols_matrix.astype(dtype)
         self._n_modes = len(modes)
         self._real_dtype = np.finfo(dtype).dtype
+        self._phase = np.empty((n, n), self._real_dtype)
+        self._cos = np.empty((n, n), self._real_dtype)
         self._carrier = np.empty((n, n), dtype)
         self._stack = np.empty((n, n_fields, n), dtype)
         self._half = np.empty((n * n_fields, cols), dtype)
@@ -68,9 +70,12 @@ class FieldStack:
         """
         rows, cols = self.model.imager.mft.shape
         n, f = self.model.n_pupil, self.n_fields
-        carrier = self._carrier
-        np.cos(phase, out=carrier.real, casting="same_kind")
-        np.sin(phase, out=carrier.imag, casting="same_kind")
+        carrier, theta = self._carrier, self._phase
+        np.copyto(theta, phase, casting="same_kind")
+        np.cos(theta, out=self._cos)
+        np.copyto(carrier.real, self._cos)
+        np.sin(theta, out=self._cos)
+        np.copyto(carrier.imag, self._cos)
         np.multiply(self._modulators, carrier[:, np.newaxis, :], out=self._stack)
         np.matmul(self._stack.reshape(n * f, n), self._cols_matrix, out=self._half)
         np.matmul(self._rows_matrix, self._half.reshape(n, f * cols), out=self._focal)

@@ -70,7 +70,7 @@ class RegressionForm:
         # Field stack layout: [E_0, E_1..E_K, (E_planet), (E_kl for the second-order term)].
         self.planet_field = k + 1 if self.planet else None
         self._second_fields = np.arange(k + 1 + self.planet, k + 1 + self.planet + len(pairs))
-        self._weights = np.where(pairs[:, 0] == pairs[:, 1], 1.0, 2.0).astype(np.float32)[:, None]
+        self._weights = np.where(pairs[:, 0] == pairs[:, 1], 1.0, 2.0).astype(np.float32)[:, None]  # 2 - d_kl
 
     def modulators(self, basis: np.ndarray, planet_tilt: np.ndarray | None) -> np.ndarray:
         """(F, N, N) pupil modulators for :class:`rtfa.fields.FieldStack` in the layout above."""
@@ -83,43 +83,59 @@ class RegressionForm:
 
     def allocate(self, n_pixels: int) -> dict:
         """Scratch buffers for :meth:`fill` (allocated once per accumulator)."""
-        n_p = len(self.products)
+        k, n_p = self.n_modes, len(self.products)
+        real = np.float32
         return {
-            "left": np.empty((n_p, n_pixels), np.complex64),
-            "right": np.empty((n_p, n_pixels), np.complex64),
-            "linear": np.empty((self.n_modes, n_pixels), np.complex64),
+            "split": np.empty((k, 2 * n_pixels), real),  # [Re E_k | Im E_k] along pixels
+            "left": np.empty((n_p, 2 * n_pixels), real),
+            "right": np.empty((n_p, 2 * n_pixels), real),
+            "cross": np.empty((n_pixels, k), np.complex64),
+            "second": np.empty((n_p, n_pixels), np.complex64),
         }
 
     def fill(self, fields: np.ndarray, out: np.ndarray, scratch: dict) -> None:
         """Write one frame's rows h (n_pixels, n_unknowns) into ``out`` from fields (F, n_pixels)."""
         k = self.n_modes
         e0, modes = fields[0], fields[1 : k + 1]
-        linear = scratch["linear"]
+        cross = scratch["cross"]
         # i conj(E_0) E_k; in the complex form this is conj(b_k) and its conjugate is b_k.
-        np.multiply(modes, np.conj(e0), out=linear)
-        linear *= 1j
+        np.multiply(modes.T, np.conj(e0)[:, np.newaxis], out=cross)
+        cross *= 1j
         if self.planet:
-            out[:, self.planet_column] = np.abs(fields[self.planet_field]) ** 2
+            planet = fields[self.planet_field]
+            np.multiply(planet.real, planet.real, out=out[:, self.planet_column], casting="same_kind")
+            out[:, self.planet_column] += planet.imag * planet.imag
+        lin = slice(self.linear_columns[0], self.linear_columns[-1] + 1)
         if self.form == "phase":
-            out[:, self.linear_columns] = (2 * linear.real).T
+            np.multiply(cross.real, 2.0, out=out[:, lin], casting="same_kind")
         else:
-            out[:, self.linear_columns] = linear.T
-            out[:, self.conjugate_columns] = np.conj(linear).T
+            out[:, lin] = cross
+            np.conjugate(cross, out=out[:, lin.stop : lin.stop + k])
         if not self.quadratic:
             return
-        left, right = scratch["left"], scratch["right"]
-        np.take(modes, self.products[:, 0], axis=0, out=left)
-        np.take(modes, self.products[:, 1], axis=0, out=right)
-        np.conjugate(left, out=left)
-        np.multiply(left, right, out=left)  # conj(E_k) E_l
+        quad = slice(lin.stop + (k if self.form == "complex" else 0), self.n_unknowns)
         if self.form == "complex":
-            out[:, self.product_columns] = left.T
+            # C_kl = conj(E_k) E_l for all (k, l), row-major.
+            np.multiply(np.conj(modes.T)[:, :, np.newaxis], modes.T[:, np.newaxis, :],
+                        out=out[:, quad].reshape(-1, k, k))
             return
+        # Re(conj(E_k) E_l) = Re E_k Re E_l + Im E_k Im E_l, for the (k <= l) pairs only, with
+        # long contiguous rows: gather the pairs' rows of [Re | Im], multiply, fold the halves.
+        n_pix = e0.shape[0]
+        split, left, right = scratch["split"], scratch["left"], scratch["right"]
+        np.copyto(split[:, :n_pix], modes.real, casting="same_kind")
+        np.copyto(split[:, n_pix:], modes.imag, casting="same_kind")
+        np.take(split, self.products[:, 0], axis=0, out=left, mode="clip")
+        np.take(split, self.products[:, 1], axis=0, out=right, mode="clip")
+        np.multiply(left, right, out=left)
+        products = left[:, :n_pix]
+        products += left[:, n_pix:]
         if self.second_order:
-            np.take(fields, self._second_fields, axis=0, out=right)
-            right *= np.conj(e0)  # conj(E_0) E_kl
-            np.subtract(left, right, out=left)
-        out[:, self.product_columns] = (self._weights * left.real).T
+            second = scratch["second"]
+            np.take(fields, self._second_fields, axis=0, out=second, mode="clip")
+            second *= np.conj(e0)  # conj(E_0) E_kl
+            products -= second.real
+        np.multiply(products.T, self._weights.T, out=out[:, quad])
 
     def min_frames(self, method: str, n_pixels: int) -> int:
         """Fewest frames a solver needs: PL/AL are minimum-norm (any T >= 1); the joint solve

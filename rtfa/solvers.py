@@ -74,15 +74,12 @@ class EstimateResult:
     """The full solved x (complex for form='complex'); per pixel (S*S, n) for PL."""
 
 
-def _normal_matrices(rows: np.ndarray, y: np.ndarray, scale: np.ndarray, weights: np.ndarray | None):
-    """Per-pixel augmented normal matrices (P, U+1, U+1) of the equilibrated, weighted rows."""
-    dtype = np.complex128 if np.iscomplexobj(rows) else np.float64
+def _normal_matrices(rows: np.ndarray, y: np.ndarray):
+    """Per-pixel augmented normal matrices (P, U+1, U+1) of rows (P, T, U) and y (P, T)."""
     p, t, u = rows.shape
-    aug = np.empty((p, t, u + 1), dtype)
-    np.divide(rows, scale, out=aug[..., :u])
+    aug = np.empty((p, t, u + 1), rows.dtype)
+    aug[..., :u] = rows
     aug[..., u] = y
-    if weights is not None:
-        aug *= np.sqrt(weights)[..., np.newaxis]
     return np.matmul(np.conj(aug.transpose(0, 2, 1)), aug)
 
 
@@ -107,34 +104,42 @@ def _residual_ms(aug_gram: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.maximum(np.real(yy - 2 * np.real(np.einsum("...i,...i->...", np.conj(x), r)) + quad), 0.0)
 
 
-def _solve_pixels(aug: np.ndarray):
-    u = aug.shape[-1] - 1
-    return _ridge_solve(aug[:, :u, :u], aug[:, :u, u])
+def _solve_joint(rows: np.ndarray, y: np.ndarray, scale: np.ndarray, root_weights: np.ndarray | None,
+                 planet: int | None):
+    """Common x with one u^2 per pixel eliminated (Schur complement: project each pixel's planet
+    column out of its rows and y), then ONE normal matrix over all pixels' rows.
 
-
-def _solve_joint(aug: np.ndarray, planet: int | None):
-    """Common x with per-pixel planet terms eliminated; returns (x per pixel (P, U), cond)."""
-    u = aug.shape[-1] - 1
-    g, r = aug[:, :u, :u], aug[:, :u, u]
-    if planet is None:
-        gram, rhs = g.sum(axis=0), r.sum(axis=0)
-        common = np.arange(u)
-    else:
-        common = np.delete(np.arange(u), planet)
-        pp = np.real(g[:, planet, planet])
+    ``rows`` (P, T, U) as stored; they are equilibrated by ``scale`` and weighted by
+    ``root_weights`` (P, T) on the way into one double-precision work array. Returns
+    (x per pixel (P, U) in equilibrated units, cond, sum of squared residuals).
+    """
+    n_pix, frames, u = rows.shape
+    common = np.arange(u) if planet is None else np.delete(np.arange(u), planet)
+    aug = np.empty((n_pix, frames, len(common) + 1), np.result_type(rows.dtype, np.float64))
+    np.divide(rows[..., common], scale[common], out=aug[..., :-1])
+    aug[..., -1] = y
+    if root_weights is not None:
+        aug *= root_weights[..., None]
+    if planet is not None:
+        p = rows[..., planet] / scale[planet]  # (P, T)
+        if root_weights is not None:
+            p = p * root_weights
+        pp = np.real(np.einsum("pt,pt->p", np.conj(p), p))
         pp_safe = np.where(pp > 0, pp, np.inf)
-        cross = g[:, common, planet]  # (P, Uc) = H_c^H p
-        gc = g[:, common[:, None], common[None, :]]
-        gram = (gc - cross[:, :, None] * np.conj(cross)[:, None, :] / pp_safe[:, None, None]).sum(axis=0)
-        rhs = (r[:, common] - cross * (r[:, planet] / pp_safe)[:, None]).sum(axis=0)
+        proj = np.einsum("pt,ptu->pu", np.conj(p), aug) / pp_safe[:, None]  # (P, Uc + 1)
+        aug -= p[..., None] * proj[:, None, :]
+    flat = aug.reshape(n_pix * frames, -1)
+    normal = np.conj(flat.T) @ flat
+    gram, rhs = normal[:-1, :-1], normal[:-1, -1]
     eig = np.linalg.eigvalsh(gram)
     x_common, _ = _ridge_solve(gram, rhs)
     cond = float(np.sqrt(max(eig[-1], 0.0) / eig[0])) if eig[0] > 0 else float("inf")
-    x = np.zeros((aug.shape[0], u), dtype=np.result_type(aug.dtype, x_common.dtype))
+    x = np.zeros((n_pix, u), dtype=np.result_type(aug.dtype, x_common.dtype))
     x[:, common] = x_common
     if planet is not None:
-        x[:, planet] = (r[:, planet] - np.einsum("pi,i->p", np.conj(cross), x_common)) / pp_safe
-    return x, cond
+        x[:, planet] = proj[:, -1] - proj[:, :-1] @ x_common
+    ssr = _residual_ms(normal, x_common).sum()
+    return x, cond, ssr
 
 
 def _consistency(form: RegressionForm, x: np.ndarray) -> dict:
@@ -169,29 +174,33 @@ def solve_rows(form: RegressionForm, rows: np.ndarray, y: np.ndarray, model_inte
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     n_pix, frames, n_unk = rows.shape
-    scale = np.sqrt(np.mean(np.abs(rows.astype(np.float64 if form.form == "phase" else np.complex128)) ** 2,
-                            axis=(0, 1)))
-    scale = np.where(scale > 0, scale, 1.0)
-    aug_plain = _normal_matrices(rows, y, scale, None)
+    scale = np.sqrt(np.einsum("ptu,ptu->u", np.conj(rows), rows, dtype=rows.dtype).real / (n_pix * frames))
+    scale = np.where(scale > 0, scale, 1.0).astype(np.float64)
+    y = y.astype(np.float64)
 
-    def run(aug):
+    def run(root_weights):
         if method == "joint":
-            return _solve_joint(aug, form.planet_column)
-        x, cond = _solve_pixels(aug)
-        return x, float(cond.max())
+            return _solve_joint(rows, y, scale, root_weights, form.planet_column)
+        h, target = rows / scale, y
+        if root_weights is not None:
+            h, target = h * root_weights[..., None], y * root_weights
+        aug = _normal_matrices(h, target)
+        x, cond = _ridge_solve(aug[:, :n_unk, :n_unk], aug[:, :n_unk, n_unk])
+        return x, float(cond.max()), _residual_ms(aug, x).sum()
 
-    x_pix, cond = run(aug_plain)
+    x_pix, cond, ssr = run(None)
     if weighting:
         predicted = model_intensity + np.real(np.einsum("ptu,pu->pt", rows / scale, x_pix))
-        x_pix, cond = run(_normal_matrices(rows, y, scale, 1.0 / np.maximum(predicted, 1.0)))
-    residual = float(np.sqrt(_residual_ms(aug_plain, x_pix).sum() / (n_pix * frames)))
+        x_pix, cond, _ = run(np.sqrt(1.0 / np.maximum(predicted, 1.0)))
+        ssr = np.sum((y - np.real(np.einsum("ptu,pu->pt", rows / scale, x_pix))) ** 2)
+    residual = float(np.sqrt(ssr / (n_pix * frames)))
     x_pix = x_pix / scale
     if method == "PL":
         x = x_pix[n_pix // 2 if pixel is None else pixel]
     else:
         x = x_pix.mean(axis=0)
     if form.planet:
-        info = np.real(aug_plain[:, form.planet_column, form.planet_column])
+        info = np.sum(np.abs(rows[..., form.planet_column]) ** 2, axis=1, dtype=np.float64)
         x = x.copy()
         x[form.planet_column] = np.sum(info * x_pix[:, form.planet_column]) / np.sum(info)
     underdetermined = method != "joint" and frames < n_unk
