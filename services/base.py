@@ -26,6 +26,8 @@ import sys
 import time
 from datetime import datetime, timezone
 
+from . import sdnotify
+
 PRIORITIES = ("ERROR", "WARNING", "NOTICE", "INFO", "DEBUG")
 
 
@@ -187,6 +189,17 @@ def read_status(run_dir: str, instance: str) -> dict | None:
         return None
 
 
+def follow(stream):
+    """``stream`` itself, or the stream re-opened when its writer re-created the file (a new
+    inode); the old mapping is closed. FileNotFoundError when the file is gone."""
+    from streams import Stream
+    if os.stat(stream.path).st_ino == stream.inode:
+        return stream
+    new = Stream.open_path(stream.path)
+    stream.close()
+    return new
+
+
 class Service:
     """Base of every rtfa service. Subclasses set ``name`` and override the hooks."""
 
@@ -204,6 +217,7 @@ class Service:
         self._next_publish = 0.0
         self.telemetry = None   # a services.telemetry.TelemetryPublisher when configured
         self.control = None     # a services.control.ControlServer when configured
+        self._notified_ready = False
 
     # ------------------------------------------------------------------ hooks
     def connect(self) -> bool:
@@ -222,11 +236,35 @@ class Service:
         return {}
 
     # ------------------------------------------------------------------ machinery
+    section = None   # the [section] of this service's settings (control/telemetry endpoints)
+
     def set_state(self, state: State) -> None:
         if state != self.state:
             self.log.info(f"state {self.state.name} -> {state.name}")
             self.state = state
             self.publish(force=True)
+            ready = state in (State.READY, State.OPERATING) and not self._notified_ready
+            self._notified_ready |= ready
+            sdnotify.notify(ready=ready, status=state.name)
+
+    def _open_endpoints(self) -> None:
+        """Bind the telemetry publisher and control server named in this service's section."""
+        section = getattr(self.config, self.section) if self.section else None
+        telemetry = getattr(section, "telemetry", "")
+        control = getattr(section, "control", "")
+        if telemetry:
+            from .telemetry import TelemetryPublisher
+            self.telemetry = TelemetryPublisher(self.name, telemetry)
+            self.log.notice(f"telemetry on {self.telemetry.address}")
+        if control:
+            from .control import ControlServer
+            self.control = ControlServer(control, self)
+            self.log.notice(f"control on {self.control.address}")
+
+    def _close_endpoints(self) -> None:
+        for endpoint in (self.control, self.telemetry):
+            if endpoint is not None:
+                endpoint.close()
 
     def request_stop(self, *_args) -> None:
         self._stop = True
@@ -261,6 +299,7 @@ class Service:
         try:
             self.set_state(State.INITIALIZED)
             self.log.notice(f"started, pid {os.getpid()}")
+            self._open_endpoints()
             while not self._stop:
                 if self.state < State.CONNECTED:
                     if self.connect():
@@ -285,9 +324,11 @@ class Service:
             self.state = State.FAILURE
             code = 1
         finally:
+            sdnotify.notify(stopping=True)
             try:
                 self.shutdown()
             finally:
+                self._close_endpoints()
                 self.state = State.SHUTDOWN if code == 0 else State.FAILURE
                 self.publish(force=True)
                 self.log.notice("stopped")
@@ -300,3 +341,47 @@ class Service:
 
     def on_disconnected(self) -> None:
         """Called when ``step`` raised Disconnected (e.g. open the loop)."""
+
+
+def limit_threads(config) -> None:
+    """Cap BLAS/OpenMP threads (``run.blas_threads``): several real-time processes share few
+    cores, and oversubscribed BLAS threads slow each small matrix product tens of times."""
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(config.run.blas_threads)
+
+
+def service_argument_parser(prog: str):
+    """The options every service takes: --config, --set, -n."""
+    import argparse
+    parser = argparse.ArgumentParser(prog=prog)
+    parser.add_argument("--config", "-c", default=None, help="TOML deployment config")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="SECTION.KEY=VALUE", help="override a config value")
+    parser.add_argument("-n", "--name", default=None, help="instance name (PID lock, state)")
+    return parser
+
+
+def service_main(cls, argv=None) -> int:
+    """``python -m services.<name>``: load the config, run one ``cls`` instance."""
+    args = service_argument_parser(cls.name).parse_args(argv)
+    return run_service(cls, args.config, args.overrides, args.name)
+
+
+def run_service(cls, config_path, overrides, instance) -> int:
+    """Load and validate the config (exit 2 naming the bad key), then run the service."""
+    from .config import ConfigError, load
+    log = Logger(instance or cls.name)
+    try:
+        config = load(config_path, overrides)
+    except ConfigError as exc:
+        log.error(f"config: {exc}")
+        return 2
+    if config.streams.dir:
+        os.environ["MILK_SHM_DIR"] = config.streams.dir
+    limit_threads(config)
+    try:
+        service = cls(config, instance)
+    except (ValueError, OSError) as exc:
+        log.error(f"configure: {exc}")
+        return 2
+    return service.run()

@@ -25,6 +25,7 @@ from typing import Any, Literal
 DEFAULT_CONFIG = "default.toml"
 DM_CHANNELS = 12
 FORBIDDEN_CHANNELS = (0, 3)   # flat and the fast AO loop: never written by the NCPA controller
+PROGRESS_KEYWORD = "RTFAFRM"  # on the worker's DM channel: the last frame it took in (bench pacing)
 
 
 class ConfigError(ValueError):
@@ -60,6 +61,7 @@ class RunConfig:
     run_dir: str = setting("", help="PID/status files; '' = $XDG_RUNTIME_DIR/rtfa or /tmp/rtfa-$UID")
     state_dir: str = setting("", help="saved state; '' = ~/.local/state/rtfa/<instance>")
     publish_hz: float = setting(10.0, min=0.1, max=1000.0, help="status/telemetry publish rate")
+    blas_threads: int = setting(1, min=1, max=256, help="BLAS threads per service process")
 
 
 @dataclass(frozen=True)
@@ -84,7 +86,7 @@ class SimCameraConfig:
 class DMSinkConfig:
     """The DM combiner (CACAO DMcomb): sums the channels, validates, clips, trips."""
 
-    poll_s: float = setting(0.0002, min=0.0, max=1.0, help="channel poll period, s")
+    poll_s: float = setting(0.0005, min=0.0, max=1.0, help="channel poll period, s")
     saturation_fraction: float = setting(0.05, min=0.0, max=1.0,
                                          help="share of clipped actuators counted as saturated")
     saturation_frames: int = setting(10, min=1,
@@ -111,9 +113,11 @@ class AlgorithmConfig:
     form: Literal["phase", "complex"] = setting("phase")
     batch_frames: int = setting(150, min=1, max=1_000_000, help="T_c, frames per update")
     gain: float = setting(0.8, min=0.0, max=2.0)
-    leak: float = setting(0.0, min=0.0, max=1.0)
+    leak: float = setting(0.0, min=0.0, max=0.999)
     region_center: tuple[int, int] = setting((32, 39), help="(row, col) of the search box, px")
     region_size: int = setting(13, min=1, max=255)
+    planet: tuple[float, float] = setting((0.0, 3.5), help="(dy, dx) lambda/D of the FA model's "
+                                                           "planet column")
     basis: SearchBasisConfig = setting(default_factory=SearchBasisConfig)
 
 
@@ -127,11 +131,17 @@ class WorkerConfig:
     input_timeout_s: float = setting(1.0, min=0.01, max=60.0,
                                      help="no input for this long: NOTCONNECTED, loop opened")
     pair_window: int = setting(256, min=1, help="unpaired frames kept waiting for a partner")
-    residual_rms_limit: float = setting(1.0, min=0.0, help="solve residual rms that opens, "
-                                                           "photons/pixel (0 = off)")
-    estimate_rms_limit: float = setting(1.0, min=0.0, help="estimate rms that opens, rad (0=off)")
+    residual_growth_limit: float = setting(10.0, min=0.0,
+                                           help="open when a solve's residual rms exceeds this "
+                                                "many times the first batch's (0 = off)")
+    estimate_rms_limit: float = setting(1.0, min=0.0,
+                                        help="open when an estimate's rms over the pupil "
+                                             "exceeds this, rad (0 = off)")
     exit_policy: Literal["hold", "zero"] = setting("hold", help="DM channel on exit")
     restore_state: bool = setting(True, help="restore the saved integrator/estimate on start")
+    control: str = setting("", help="ZeroMQ REP control endpoint, e.g. tcp://127.0.0.1:7710 "
+                                    "('' = none)")
+    telemetry: str = setting("", help="ZeroMQ PUB telemetry endpoint ('' = none)")
 
 
 @dataclass(frozen=True)

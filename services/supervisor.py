@@ -1,0 +1,188 @@
+"""The supervisor: starts the services as child processes in dependency order, waits for each to
+be ready, restarts a crashed one with exponential backoff, and stops them all (reverse order) on
+shutdown. ``rtfa up`` runs it in the foreground (as a systemd ``simple`` unit or in tmux);
+``rtfa down`` signals it; ``rtfa status`` reads the status files the services publish.
+
+A child is READY when its status file (``<run_dir>/<name>.status.json``) shows its PID in state
+READY or OPERATING. Children get the same config file and ``--set`` overrides as the supervisor.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from .base import Service, State, lock_holder, read_status, run_dir_of
+
+SERVICES = {"sim-wfs": "services.sim_wfs:SimWFS", "sim-camera": "services.sim_camera:SimCamera",
+            "dm-sink": "services.dm_sink:DMSink", "rtfa-worker": "services.worker:Worker"}
+"""Service name -> "module:Class"; ``python -m <module>`` runs it."""
+READY_STATES = (State.READY, State.OPERATING)
+STOP_GRACE_S = 3.0
+HEALTHY_AFTER_S = 30.0
+
+
+def service_command(name: str, config_path: str | None, overrides) -> list[str]:
+    """The command line that runs service ``name`` with this config."""
+    if name not in SERVICES:
+        raise ValueError(f"unknown service {name!r}; known: {sorted(SERVICES)}")
+    cmd = [sys.executable, "-m", SERVICES[name].split(":")[0]]
+    if config_path:
+        cmd += ["--config", config_path]
+    for assignment in overrides:
+        cmd += ["--set", assignment]
+    return cmd
+
+
+def service_class(name: str) -> type:
+    """The Service subclass of service ``name``."""
+    from importlib import import_module
+    module, cls = SERVICES[name].split(":")
+    return getattr(import_module(module), cls)
+
+
+class Child:
+    """One supervised service process."""
+
+    def __init__(self, name: str, command: list[str]):
+        self.name = name
+        self.command = command
+        self.process: subprocess.Popen | None = None
+        self.started_at = 0.0
+        self.restarts = 0
+        self.backoff = 0.0
+        self.restart_at = None
+
+    def start(self, env) -> None:
+        self.process = subprocess.Popen(self.command, env=env)
+        self.started_at = time.monotonic()
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.process is None else self.process.pid
+
+    def running(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+
+class Supervisor(Service):
+    """Runs and watches the services named in ``supervisor.services``."""
+
+    name = "supervisor"
+
+    def __init__(self, config, instance=None, config_path=None, overrides=()):
+        super().__init__(config, instance)
+        s = config.supervisor
+        self.children = [Child(n, service_command(n, config_path, overrides)) for n in s.services]
+        self.env = dict(os.environ)
+        if config.streams.dir:
+            self.env["MILK_SHM_DIR"] = config.streams.dir
+
+    def connect(self) -> bool:
+        for child in self.children:
+            holder = lock_holder(self.run_dir, child.name)
+            if holder is not None:
+                raise RuntimeError(f"{child.name} is already running (PID {holder}); "
+                                   "stop it first (rtfa down)")
+        for child in self.children:
+            child.start(self.env)
+            self.log.notice(f"started {child.name} (PID {child.pid})")
+            if not self.wait_ready(child):
+                return False
+        return True
+
+    def wait_ready(self, child: Child) -> bool:
+        """Wait until ``child`` publishes READY/OPERATING; False on stop, exit or timeout."""
+        deadline = time.monotonic() + self.config.supervisor.ready_timeout_s
+        while not self.stopping:
+            status = read_status(self.run_dir, child.name)
+            if status and status.get("pid") == child.pid and status.get("state") in READY_STATES:
+                self.log.notice(f"{child.name} is {State(status['state']).name}")
+                return True
+            if not child.running():
+                self.log.error(f"{child.name} exited with code {child.process.returncode} "
+                               "before it was ready")
+                raise RuntimeError(f"{child.name} failed to start")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{child.name} was not ready within "
+                                   f"{self.config.supervisor.ready_timeout_s} s")
+            time.sleep(0.05)
+        return False
+
+    def on_connected(self) -> None:
+        self.set_state(State.OPERATING)
+
+    def step(self) -> None:
+        s = self.config.supervisor
+        now = time.monotonic()
+        for child in self.children:
+            if child.running():
+                if child.backoff and now - child.started_at > HEALTHY_AFTER_S:
+                    child.backoff = 0.0
+                continue
+            if child.restart_at is None:
+                code = child.process.returncode
+                if child.restarts >= s.max_restarts:
+                    raise RuntimeError(f"{child.name} exited (code {code}) and has been "
+                                       f"restarted {child.restarts} times: giving up")
+                child.backoff = min(max(child.backoff * 2, s.restart_backoff_s),
+                                    s.restart_backoff_max_s)
+                child.restart_at = now + child.backoff
+                self.log.warning(f"{child.name} (PID {child.pid}) exited with code {code}; "
+                                 f"restarting in {child.backoff:.1f} s")
+            elif now >= child.restart_at:
+                child.restart_at = None
+                child.restarts += 1
+                child.start(self.env)
+                self.log.notice(f"restarted {child.name} (PID {child.pid}), restart "
+                                f"{child.restarts}")
+        time.sleep(0.05)
+
+    def status(self) -> dict:
+        return {"children": {c.name: {"pid": c.pid, "running": c.running(),
+                                      "restarts": c.restarts} for c in self.children}}
+
+    def shutdown(self) -> None:
+        stop_processes([c.process for c in reversed(self.children) if c.process is not None])
+
+
+def stop_processes(processes) -> None:
+    """Stop each process in turn: SIGTERM, then SIGKILL if still alive after the grace period
+    (consumers first, so the worker applies its DM exit policy while the DM sink still runs)."""
+    for p in processes:
+        if p.poll() is not None:
+            continue
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def signal_supervisor(config, instance: str = "supervisor", sig=signal.SIGTERM,
+                      timeout: float = 10.0) -> int | None:
+    """Send ``sig`` to a running supervisor and wait for it to exit; its PID, or None."""
+    run_dir = run_dir_of(config)
+    pid = lock_holder(run_dir, instance)
+    if pid is None:
+        return None
+    os.kill(pid, sig)
+    deadline = time.monotonic() + timeout
+    while lock_holder(run_dir, instance) is not None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return pid
+
+
+if __name__ == "__main__":
+    from .base import service_argument_parser, Logger
+    from .config import ConfigError, load
+    args = service_argument_parser("supervisor").parse_args()
+    try:
+        cfg = load(args.config, args.overrides)
+    except ConfigError as exc:
+        Logger("supervisor").error(f"config: {exc}")
+        raise SystemExit(2)
+    raise SystemExit(Supervisor(cfg, args.name, args.config, args.overrides).run())
