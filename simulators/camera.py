@@ -19,9 +19,10 @@ def bench_pupil(optics: OpticsConfig) -> tuple[PupilGrid, np.ndarray]:
 def star_photons_per_frame(camera: CameraConfig, grid: PupilGrid, pupil: np.ndarray) -> float:
     """Star photons entering the pupil per frame: flux (photons/ms/m^2) x exposure (ms) x pupil area.
 
-    The area is that of the sampled pupil, ``sum(P^2) dx^2`` m^2, so ``sum |E_pupil|^2`` equals it.
+    The area is the sampled pupil's geometric area ``sum(P) dx^2`` m^2 (grey edges count their
+    covered fraction); the camera scales its pupil field so that ``sum |E_pupil|^2`` equals it.
     """
-    return camera.star_flux * (camera.exposure / 1e-3) * float(np.sum(pupil**2)) * grid.dx**2
+    return camera.star_flux * (camera.exposure / 1e-3) * float(np.sum(pupil)) * grid.dx**2
 
 
 class ScienceCamera:
@@ -54,6 +55,8 @@ class ScienceCamera:
             sources.append(np.sqrt(planet.contrast) * amplitude * tilt)
         self._sources = np.stack(sources)
         self._wave = np.empty(self.grid.shape, dtype=np.complex128)
+        self._fields = np.empty(self._sources.shape, dtype=np.complex128)
+        self._modes = self.coronagraph.modes.reshape(len(self.coronagraph.modes), -1).astype(np.complex128)
 
     def _check(self, name: str, array) -> np.ndarray:
         array = np.asarray(array, dtype=np.float64)
@@ -75,7 +78,9 @@ class ScienceCamera:
         phase = self.science_phase(true_phase, dm_opd)
         np.cos(phase, out=self._wave.real)
         np.sin(phase, out=self._wave.imag)
-        fields = self.coronagraph.forward(self._sources * self._wave)
+        fields = np.multiply(self._sources, self._wave, out=self._fields)
+        flat = fields.reshape(len(fields), -1)
+        flat -= (flat @ self._modes.T) @ self._modes  # the coronagraph, Cor{g} = g - Q <Q, g>
         focal = self.mft.forward(fields.astype(np.complex64))
         return np.sum(np.square(focal.real) + np.square(focal.imag), axis=0, dtype=np.float64)
 
