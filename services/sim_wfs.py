@@ -25,7 +25,7 @@ from streams.stream import pid_alive
 from .base import Service, State
 from .config import PROGRESS_KEYWORD, bench_config, channel_name
 
-PACE_STALL_S = 1.0
+PACE_STALL_S = 2.0
 IDLE_S = 0.05
 
 
@@ -81,6 +81,8 @@ class SimWFS(Service):
             time.sleep(IDLE_S)
             return
         if cfg.max_lead and not self._wait_for_worker(cfg.max_lead):
+            if cfg.rate_hz:   # paced: the clock restarts from now
+                self._clock_start = time.monotonic() - self.frames / cfg.rate_hz
             return
         if cfg.rate_hz:
             due = self._clock_start + self.frames / cfg.rate_hz
@@ -88,7 +90,8 @@ class SimWFS(Service):
             if wait > 0:
                 time.sleep(wait)
             elif wait < -1.0 / cfg.rate_hz:
-                self.late += 1
+                self.late += 1    # a missed tick: the clock re-anchors instead of bursting
+                self._clock_start -= wait
         atime_ns = time.clock_gettime_ns(time.CLOCK_REALTIME)
         number, _, true_phase, measured = self.source.step()
         np.copyto(self._measured, measured, casting="same_kind")

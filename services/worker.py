@@ -129,6 +129,7 @@ class Worker(Service):
         self.counters = dict(paired=0, unpaired=0, dropped=0, rejected=0, discarded=0,
                              updates=0, opened=0, solves=0)
         self.last_frame = 0
+        self.solve_ms = None
         self.restored = False
         self.state_file = state_path(state_dir_of(config), self.instance)
         if config.worker.restore_state:
@@ -274,6 +275,7 @@ class Worker(Service):
             except TimeoutError:
                 idle = time.monotonic() - self._last_input
                 self._poll_solve()
+                self._report_progress()
                 if idle > self.config.worker.input_timeout_s:
                     raise Disconnected(f"no camera frame for {idle:.1f} s") from None
                 return
@@ -290,7 +292,6 @@ class Worker(Service):
             return
         self.counters["paired"] += 1
         self.last_frame = n
-        self.channel.keywords[PROGRESS_KEYWORD] = n
         self._check_trip()
         if not self.loop_closed:
             close_at = self.config.worker.close_loop_at_frame
@@ -300,6 +301,13 @@ class Worker(Service):
         if self.loop_closed:
             self._take(n)
         self._poll_solve()
+        self._report_progress()
+
+    def _report_progress(self) -> None:
+        """Publish the last frame taken in (keyword RTFAFRM on our channel), except while a
+        solve runs: a paced simulated bench (``sim_wfs.max_lead``) then waits for the solve."""
+        if self._solve is None and self.last_frame:
+            self.channel.keywords[PROGRESS_KEYWORD] = self.last_frame
 
     def _pair(self, n: int) -> bool:
         """Bring the WFS reader to frame ``n``; True when self._wfs holds WFS frame n."""
@@ -363,6 +371,7 @@ class Worker(Service):
         if self.accumulator.frames >= self.settings["tc"]:
             snapshot = self.accumulator.snapshot()
             self.accumulator.reset()
+            self._solve_started = time.monotonic()
             self._solve = self._executor.submit(snapshot.solve, self.settings["method"])
 
     def _dm_settled(self, n: int) -> bool:
@@ -394,6 +403,7 @@ class Worker(Service):
             return
         future, self._solve = self._solve, None
         self.counters["solves"] += 1
+        self.solve_ms = (time.monotonic() - self._solve_started) * 1e3
         try:
             result = future.result()
         except Exception as exc:  # noqa: BLE001 - a failed solve opens the loop, never crashes
@@ -488,7 +498,7 @@ class Worker(Service):
     def status(self) -> dict:
         return {**self.counters, "loop_state": "closed" if self.loop_closed else "open",
                 "frame": self.last_frame, "restored": self.restored,
-                "accumulated": self.accumulator.frames, **self.settings,
+                "accumulated": self.accumulator.frames, "solve_ms": self.solve_ms, **self.settings,
                 "latency_p50_us": self.latency.percentile_us(50),
                 "latency_p99_us": self.latency.percentile_us(99),
                 "estimate_coefficients": [float(c) for c in self.last_coefficients]}
