@@ -12,11 +12,17 @@ messages of that topic from 0, so a subscriber sees its own gaps (a restart star
 arrays become lists, numpy scalars Python numbers). Any language with msgpack and ZeroMQ
 decodes it. Topics and their payload keys are listed in ``docs/deploying.md``.
 
-Never blocking: the socket is an XPUB with ``XPUB_NODROP`` and a send high-water mark, sent with
-``NOBLOCK``. When a subscriber's queue is full the message is not sent, ``publish`` returns
-False and :attr:`TelemetryPublisher.drops` counts it (``counters`` messages carry it as
-``telemetry_drops``). ZMTP heartbeats disconnect a subscriber that stopped reading within
-``heartbeat_s`` × 3 of its queue filling, so one stuck viewer costs the others a bounded gap.
+Never blocking, drops counted, subscribers isolated: the socket is an XPUB with a send
+high-water mark per subscriber, sent with ``NOBLOCK``. It first tries with ``XPUB_NODROP``
+set, which refuses (EAGAIN) when a matching subscriber's queue is full: that is counted in
+:attr:`TelemetryPublisher.drops` (``counters`` messages carry it as ``telemetry_drops``),
+``publish`` returns False, and the message goes out again in lossy mode, so every subscriber
+that keeps up still gets it. libzmq then parks the full subscriber until it has read half its
+queue: it misses the messages meanwhile without further refusals, so ``drops`` counts overflow
+EPISODES (publishes that found a queue full), and the subscriber counts the exact number it
+missed from the gaps in ``seq`` (:attr:`TelemetrySubscriber.missed`). One stuck viewer never
+costs the loop time nor the other viewers a message. ZMTP heartbeats (``heartbeat_s``)
+disconnect peers that vanished without closing.
 """
 from __future__ import annotations
 
@@ -185,9 +191,10 @@ class TelemetryPublisher:
     service : service name carried in every message (e.g. "rtfa-worker").
     address : endpoint to bind; ``tcp://127.0.0.1:*`` binds an ephemeral port (see
         :attr:`address`). Non-loopback addresses need ``curve``.
-    hwm : messages queued per subscriber before ``publish`` drops (returns False).
+    hwm : messages queued per subscriber before that subscriber starts missing messages
+        (``publish`` returns False and counts a drop).
     curve : CURVE server keys, or None on loopback.
-    heartbeat_s : ZMTP ping interval; a subscriber silent for 3× this is disconnected.
+    heartbeat_s : ZMTP ping interval; a peer silent for 3× this is disconnected.
     """
 
     def __init__(self, service: str, address: str = "tcp://127.0.0.1:7704", hwm: int = 1000,
@@ -213,7 +220,8 @@ class TelemetryPublisher:
         self._topics = {t: t.encode() for t in TOPICS}
 
     def publish(self, topic: str, payload: dict) -> bool:
-        """Send ``payload`` under ``topic`` without waiting; False when it was dropped.
+        """Send ``payload`` under ``topic`` without waiting; False when it found a subscriber's
+        queue full (counted in ``drops``; that subscriber misses it, the others get it).
 
         ``counters`` payloads get ``telemetry_drops`` (this publisher's drop count) added.
         Raises ValueError for an unknown topic, TypeError for a value msgpack cannot carry.
@@ -231,8 +239,13 @@ class TelemetryPublisher:
             self._drain_subscriptions()
         try:
             sock.send_multipart((topic_bytes, body), zmq.NOBLOCK, copy=False)
-        except zmq.Again:
+        except zmq.Again:   # some subscriber's queue is full: it misses this one, others not
             self.drops += 1
+            sock.setsockopt(zmq.XPUB_NODROP, 0)
+            try:
+                sock.send_multipart((topic_bytes, body), zmq.NOBLOCK, copy=False)
+            finally:
+                sock.setsockopt(zmq.XPUB_NODROP, 1)
             return False
         return True
 

@@ -1,0 +1,39 @@
+import threading
+
+import pytest
+
+
+@pytest.fixture
+def shm(tmp_path, monkeypatch):
+    """A private stream directory (MILK_SHM_DIR), also seen by child processes."""
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    return tmp_path
+
+
+@pytest.fixture
+def in_thread():
+    """Run ``poller(timeout_ms)`` in a background thread until the test ends (or ``stop()``)."""
+    threads = []
+
+    def start(poller, timeout_ms=20):
+        stop = threading.Event()
+
+        def loop():
+            while not stop.is_set():
+                poller(timeout_ms)
+
+        thread = threading.Thread(target=loop, daemon=True)
+        thread.start()
+        threads.append((stop, thread))
+
+        def halt():
+            stop.set()
+            thread.join(5)
+            assert not thread.is_alive()
+
+        return halt
+
+    yield start
+    for stop, thread in threads:
+        stop.set()
+        thread.join(5)
