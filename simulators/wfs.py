@@ -14,7 +14,8 @@ class WavefrontSensor:
     reported(t) = optical_gain * K[phi_r(t - latency)] + noise (see ``WFSConfig``). The Gaussian
     reconstruction K is a pupil-normalised blur, ``(G * (w phi)) / (G * w)`` with w the pupil
     support, so the pupil edge is not darkened; it is applied as ``G @ x @ G.T`` with a
-    precomputed (N, N) kernel matrix. Outside the pupil the report is 0. Until ``latency`` frames
+    precomputed (N, N) kernel matrix; outside the pupil it reports 0. The ideal model reports
+    ``optical_gain * phi_r`` everywhere, so with gain 1 and no noise it is exactly phi_r. Until ``latency`` frames
     have been measured the oldest measurement is repeated. ``seed`` seeds the noise.
     """
 
@@ -31,7 +32,7 @@ class WavefrontSensor:
             self._gain_map = np.where(self._support > 0, config.optical_gain / np.where(weight > 0, weight, 1), 0.0)
         else:
             self._kernel = None
-            self._gain_map = config.optical_gain * self._support
+            self._gain_map = np.full(grid.shape, float(config.optical_gain))
         self._history = np.zeros((config.latency_frames + 1, *grid.shape))
         self._count = 0
 
