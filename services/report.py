@@ -107,7 +107,8 @@ def _plots(out_dir, config, summary, dm_history, camera_frames) -> list[str]:
                                                 ("after", dm_history[-1]))):
         phase = truth.residual(command) * mask
         im = ax.imshow(phase, origin="lower", cmap="RdBu_r")
-        ax.set_title(f"NCPA {label} (frame {n}): {np.sqrt(truth.variance(truth.residual(command))):.2e} rad rms")
+        rms = np.sqrt(truth.variance(truth.residual(command)))
+        ax.set_title(f"NCPA {label} (frame {n})\n{rms:.2e} rad rms", fontsize=10)
         fig.colorbar(im, ax=ax, label="rad")
         ax.set_xticks([])
         ax.set_yticks([])

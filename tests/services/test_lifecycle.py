@@ -1,0 +1,75 @@
+"""Lifecycle plumbing: PID lock, atomic state, log format, clean signal shutdown."""
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from services.base import LockError, Logger, PidLock, State, lock_holder, read_status
+from services.state import load_state, save_state, state_path
+
+
+def test_pid_lock_refuses_a_second_live_instance(tmp_path):
+    first = PidLock(str(tmp_path), "worker-a")
+    first.acquire()
+    try:
+        assert lock_holder(str(tmp_path), "worker-a") == os.getpid()
+        with pytest.raises(LockError, match=f"live PID {os.getpid()}"):
+            PidLock(str(tmp_path), "worker-a").acquire()
+        PidLock(str(tmp_path), "worker-b").acquire()   # another instance name is independent
+    finally:
+        first.release()
+    assert lock_holder(str(tmp_path), "worker-a") is None
+
+
+def test_stale_pid_file_is_taken_over(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (tmp_path / "worker.pid").write_text(f"{dead.pid}\n")     # a crashed process's file
+    assert lock_holder(str(tmp_path), "worker") is None
+    (tmp_path / "other.pid").write_text("1\n")                  # a PID now running init
+    lock = PidLock(str(tmp_path), "other")
+    lock.acquire()
+    assert (tmp_path / "other.pid").read_text().split()[0] == str(os.getpid())
+    lock.release()
+
+
+def test_state_round_trip_is_atomic(tmp_path):
+    path = state_path(str(tmp_path / "state"), "rtfa-worker")
+    command = np.linspace(-1e-8, 1e-8, 16).reshape(4, 4)
+    save_state(path, {"command": command}, {"loop": {"gain": 0.5, "method": "AL"}})
+    save_state(path, {"command": 2 * command}, {"loop": {"gain": 0.4, "method": "joint"}})
+    arrays, settings = load_state(path)
+    np.testing.assert_array_equal(arrays["command"], 2 * command)
+    assert settings == {"loop": {"gain": 0.4, "method": "joint"}}
+    assert os.listdir(os.path.dirname(path)) == ["rtfa-worker.state.npz"]   # no temp left
+    assert load_state(str(tmp_path / "none.npz")) is None
+
+
+def test_log_lines_have_utc_timestamp_and_priority(capsys):
+    Logger("rtfa-worker").notice("loop closed")
+    line = capsys.readouterr().err.strip()
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z NOTICE rtfa-worker: loop closed",
+                        line), line
+    with pytest.raises(ValueError, match="priority"):
+        Logger("x").log("LOUD", "no")
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_service_stops_cleanly_within_two_seconds(deployment, sig):
+    proc = deployment.start("services.dm_sink")
+    deployment.wait("dm-sink", lambda s: s["state"] == State.OPERATING, what="OPERATING")
+    second = deployment.start("services.dm_sink")          # same instance name: refused
+    assert second.wait(30) == 3
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    assert proc.wait(5) == 0
+    assert time.monotonic() - t0 < 2.0
+    assert read_status(str(deployment.run), "dm-sink")["state_name"] == "SHUTDOWN"
+    assert lock_holder(str(deployment.run), "dm-sink") is None
