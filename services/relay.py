@@ -78,7 +78,7 @@ class RelayError(RuntimeError):
 @dataclass
 class _Credit:
     pending: bool = False
-    last_cnt0: int = -1
+    last_frame: tuple[int, int] = (-1, -1)    # (source generation, cnt0) of the last frame sent
     last_sent: float = -float("inf")
 
 
@@ -88,6 +88,7 @@ class _Source:
     def __init__(self, name: str):
         self.name = name
         self.stream: Stream | None = None
+        self.generation = 0          # bumped at each (re)open: a re-created stream restarts cnt0
         self._checked = -float("inf")
         self._message: bytearray | None = None
         self._pixels: np.ndarray | None = None
@@ -116,6 +117,7 @@ class _Source:
             raise RelayError(f"stream '{self.name}' is 3-D {s.shape}: the relay header carries "
                              "two axes")
         self.stream = s
+        self.generation += 1
         self._pixels = None
         self._framed_cnt0 = -1
         return s
@@ -240,12 +242,13 @@ class ImageRelayServer:
                 self._send(client, ERROR_PREFIX + str(exc).encode()[:250])
                 credit.pending = False
                 continue
-            if stream is None or stream.cnt0 == credit.last_cnt0 or stream.cnt0 == 0:
+            if stream is None or stream.cnt0 == 0 or \
+                    (source.generation, stream.cnt0) == credit.last_frame:
                 continue
             cnt0, message = source.message()
             if self._send(client, message):
                 credit.pending = False
-                credit.last_cnt0 = cnt0
+                credit.last_frame = (source.generation, cnt0)
                 credit.last_sent = now
                 sent += 1
         self.frames_sent += sent
