@@ -103,7 +103,7 @@ def _calibrate(target, atmosphere, grid, pupil_bytes, wavelength, lag, margin, s
             f"ao.target_strehl {target!r} is unreachable on this grid ({n} samples across the pupil, "
             f"lag {lag} frames): the mean Strehl runs from {s_low:.4f} (open loop) to {s_high:.4f} "
             f"(f_c = {high:.1f} cycles/D, everything the grid holds corrected)")
-    for _ in range(30):
+    for _ in range(24):  # f_c to within 3e-6 cycles/D
         mid = 0.5 * (low + high)
         if mean_strehl(mid) < target:
             low = mid

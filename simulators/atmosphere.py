@@ -11,6 +11,8 @@ interpolation between the screen's samples.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.special import gamma, kv
 
@@ -75,6 +77,12 @@ class _Extruder:
         view[0] = self.A @ view[self.rows, self.cols] + strength * (self.B @ noise)
 
 
+@lru_cache(maxsize=8)
+def _extruder(width: int, spacing: float, outer_scale: float) -> _Extruder:
+    """The (read-only) extrusion operator of a screen geometry, built once per process."""
+    return _Extruder(width, spacing, outer_scale)
+
+
 class Atmosphere:
     """Frozen-flow von Karman turbulence over a pupil, in radians at ``wavelength``.
 
@@ -98,7 +106,7 @@ class Atmosphere:
         self.patch_size = grid.n + 2 * self.margin
         width = self.patch_size + 1  # one more sample for the bilinear interpolation
         self._rng = np.random.default_rng(seed)
-        self._extruder = _Extruder(width, grid.dx, config.outer_scale)
+        self._extruder = _extruder(width, grid.dx, config.outer_scale)
         total = (config.outer_scale / self.r0) ** (5 / 3)
         layers = [layer for layer in config.layers if layer.cn2_fraction > 0]
         self._strength = np.sqrt([total * layer.cn2_fraction for layer in layers])

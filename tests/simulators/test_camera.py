@@ -76,7 +76,7 @@ def test_camera_matches_hcipy_fraunhofer_and_perfect_coronagraph():
     prop = hcipy.FraunhoferPropagator(hgrid, fgrid, focal_length=8.0)
     aperture = hcipy.Field(cam.pupil.ravel(), hgrid)
     coro = hcipy.PerfectCoronagraph(aperture, order=2)
-    total = cam.photons(phase) * 0
+    total = np.zeros((64, 64))
     science = (phase + cam.ncpa.phase).ravel()
     scale = np.sqrt(cam.star_photons / np.sum(cam.pupil**2))
     dy, dx = planet.offset
