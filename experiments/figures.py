@@ -83,3 +83,24 @@ def camera_frames(figure, axes, frames, titles, floor: float = 1e-3) -> None:
         ax.set_title(title, fontsize="small")
         ax.set_axis_off()
     figure.colorbar(image, ax=list(axes), shrink=0.8, label="photons / pixel / frame")
+
+
+def loop_history(folder: Path, name: str, runs: dict, pupil) -> list[str]:
+    """The closed-loop figures of one or more runs {label: closed_loop record}.
+
+    Writes ``{name}_variance.png`` (residual NCPA variance after each update) and
+    ``{name}_ncpa.png`` (the NCPA before and after, with variance and P-V); returns the file names.
+    """
+    figure, axes = new_figure(1, 1, (5.0, 3.4))
+    curves(axes[0, 0], {label: ([0, *r["exposures"]], [r["variance_initial"], *r["variance"]])
+                        for label, r in runs.items()},
+           "exposures since the loop started", "residual NCPA variance (rad²)")
+    files = [save(figure, folder / f"{name}_variance.png")]
+    first = next(iter(runs.values()))
+    maps = [first["initial_phase"], *(r["final_phase"] for r in runs.values())]
+    titles = [f"initial: var {first['variance_initial']:.2e}, P-V {first['peak_to_valley_initial']:.3f}"]
+    titles += [f"{label}: var {r['variance'][-1]:.2e}, P-V {r['peak_to_valley'][-1]:.3f}" for label, r in runs.items()]
+    figure, axes = new_figure(1, len(maps), (3.4, 3.0))
+    phase_maps(figure, axes[0], maps, titles, pupil)
+    files.append(save(figure, folder / f"{name}_ncpa.png"))
+    return files

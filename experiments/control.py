@@ -1,0 +1,106 @@
+"""control (paper Fig. 1): the FA on 500 exposures recovers the NCPA coefficients and the planet.
+
+Runs, each open loop with the AO closed (mean Strehl 0.55), a noiseless detector and a 1e-6
+planet at the box centre, search basis = aberration basis Z43-Z46, AL estimate:
+
+- ``paper``: the paper's FA model (complex form, first order in the NCPA) at the NCPA of the
+  control case (0.068 rad rms);
+- ``second-order``: the same NCPA with the estimator's -phi_u^2/2 field term kept;
+- ``weak-ncpa``: the NCPA scaled by 0.1, second-order term kept: where the truncation error of
+  the intensity model falls below the planet's signal.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments import figures, setups
+from experiments.executor import Task
+from experiments.registry import Experiment, Outcome, Row
+from experiments.report import fmt
+from experiments.tasks import run_estimate_curve
+from simulators import NCPAConfig, ncpa_preset
+
+VARIANTS = {
+    "paper": {"form": "complex", "second_order": False, "scale": 1.0},
+    "second-order": {"form": "phase", "second_order": True, "scale": 1.0},
+    "weak-ncpa": {"form": "phase", "second_order": True, "scale": 0.1},
+}
+PAPER_PLANET_RATIO = 0.99964
+
+FULL = {"frames": 500, "strehl": 0.55, "planet_contrast": 1e-6, "pupil_samples": 64, "method": "AL"}
+QUICK = {**FULL, "frames": 300}
+
+
+def plan(params, seed):
+    ncpa = ncpa_preset("z43-46")
+    tasks = []
+    for name, variant in VARIANTS.items():
+        kwargs = dict(seed=seed, strehl=params["strehl"],
+                      ncpa=NCPAConfig(zernike=ncpa.zernike, scale=variant["scale"]),
+                      zernikes=setups.CONTROL_ZERNIKES, planet_contrast=params["planet_contrast"], fa_planet=True,
+                      form=variant["form"], second_order=variant["second_order"], frames=params["frames"],
+                      checkpoint=params["frames"], methods=("PL", "AL", "joint"),
+                      pupil_samples=params["pupil_samples"])
+        tasks.append(Task(run_estimate_curve, kwargs, params["frames"], f"control-{name}"))
+    return tasks
+
+
+def summarize(params, results, folder):
+    method = params["method"]
+    runs = dict(zip(VARIANTS, results))
+    summary = {"variants": {}}
+    for name, run in runs.items():
+        true = np.asarray(run["true_coefficients"])
+        est = np.asarray(run["coefficients"][method])
+        summary["variants"][name] = {
+            **VARIANTS[name],
+            "coefficients_true": true, "coefficients_estimated": est,
+            "coefficient_rel_error": (est - true) / true,
+            "planet_flux_ratio": run["planet_contrast"][method] / params["planet_contrast"],
+            "planet_flux_ratio_by_method": {m: c / params["planet_contrast"] for m, c in run["planet_contrast"].items()},
+            "coefficients_by_method": run["coefficients"], "mean_strehl": run["strehl"],
+        }
+    paper = summary["variants"]["paper"]
+    for key in ("coefficients_true", "coefficients_estimated", "coefficient_rel_error", "planet_flux_ratio"):
+        summary[key] = paper[key]
+    summary["planet_flux_ratio_weak_ncpa"] = summary["variants"]["weak-ncpa"]["planet_flux_ratio"]
+    summary["labels"] = runs["paper"]["labels"]
+
+    figure, axes = figures.new_figure(1, 2, (5.0, 3.4))
+    figures.bar_chart(axes[0, 0], summary["labels"],
+                      {"true": paper["coefficients_true"],
+                       **{f"{m} ({n})": summary["variants"][n]["coefficients_by_method"][m]
+                          for n in ("paper", "second-order") for m in ("AL",)},
+                       "PL (paper)": paper["coefficients_by_method"]["PL"]}, "coefficient (rad)")
+    axes[0, 0].set_title(f"Z43-Z46, {params['frames']} exposures, S = {params['strehl']}", fontsize="small")
+    names = list(VARIANTS)
+    ratios = {m: [summary["variants"][n]["planet_flux_ratio_by_method"][m] for n in names] for m in ("PL", "AL", "joint")}
+    figures.bar_chart(axes[0, 1], names, ratios, "estimated / true planet contrast")
+    axes[0, 1].axhline(1.0, color="k", ls=":")
+    axes[0, 1].set_yscale("symlog", linthresh=1.0)
+    files = [figures.save(figure, folder / "coefficients.png")]
+
+    weak = summary["variants"]["weak-ncpa"]
+    rows = [
+        Row("planet flux ratio (paper model, NCPA 0.068 rad rms)", fmt(paper["planet_flux_ratio"], 5),
+            fmt(PAPER_PLANET_RATIO, 5), "first-order model error, time-mean, leaks into u^2"),
+        Row("planet flux ratio (second-order term kept)", fmt(summary["variants"]["second-order"]["planet_flux_ratio"], 5),
+            "—", "third-order error still ~ the 1e-6 planet at 3.5 λ/D"),
+        Row("planet flux ratio (NCPA x 0.1, second order)", fmt(weak["planet_flux_ratio"], 5), fmt(PAPER_PLANET_RATIO, 5),
+            "the truncation error falls below the planet"),
+        Row("max abs. relative coefficient error (paper model)", fmt(float(np.max(np.abs(paper["coefficient_rel_error"])))),
+            "Fig. 1: visually exact", ""),
+        Row("mean Strehl of the frames", fmt(paper["mean_strehl"]), "0.55", ""),
+    ]
+    return Outcome(summary, rows, files)
+
+
+EXPERIMENT = Experiment(
+    name="control", title="coefficients and planet flux from 500 exposures", paper="Fig. 1",
+    setup=("Open loop, AO closed from the start at a mean Strehl of 0.55 (1.6 µm), noiseless detector, "
+           "NCPA Z43-Z46 (0.068 rad rms), search basis Z43-Z46, a 1e-6 planet at (0, +3.5) λ/D modelled "
+           "by the FA planet column, AL estimate over the 13 x 13 box. Three variants: the paper's first-order "
+           "FA model; with the second-order field term; and with the NCPA scaled by 0.1."),
+    full=FULL, quick=QUICK, plan=plan, summarize=summarize,
+)
