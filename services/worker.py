@@ -293,9 +293,13 @@ class Worker(Service):
         self.counters["paired"] += 1
         self.last_frame = n
         self._check_trip()
-        if not self.loop_closed:
-            close_at = self.config.worker.close_loop_at_frame
-            if close_at >= 0 and n >= close_at and not self._auto_close_done:
+        close_at = self.config.worker.close_loop_at_frame
+        if close_at >= 0 and not self._auto_close_done:
+            if self.counters["paired"] == 1 and n > close_at + 1:
+                self._auto_close_done = True     # started late (a restart): stay open
+                self.log.notice(f"first frame {n} is past worker.close_loop_at_frame = "
+                                f"{close_at}: the loop stays open")
+            elif n >= close_at:
                 self._auto_close_done = True
                 self.close_loop(f"worker.close_loop_at_frame = {close_at}")
         if self.loop_closed:
