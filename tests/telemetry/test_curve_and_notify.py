@@ -10,36 +10,13 @@ import zmq
 import zmq.auth
 
 from services import sdnotify
-from services.control import ControlClient, ControlServer, Setting
+from services.control import ControlClient, ControlServer
 from services.telemetry import (CurveConfig, TelemetryPublisher, TelemetrySubscriber,
                                 is_local_address)
 
+from .targets import Integrator
+
 needs_curve = pytest.mark.skipif(not zmq.has("curve"), reason="libzmq without CURVE")
-
-
-class Counter:
-    settable = {"gain": Setting(float, 0.0, 2.0)}
-
-    def __init__(self):
-        self.gain = 0.5
-
-    def control_status(self):
-        return {"gain": self.gain}
-
-    def control_loop(self, state):
-        pass
-
-    def control_set(self, key, value):
-        self.gain = value
-
-    def control_zero(self):
-        pass
-
-    def control_save(self):
-        pass
-
-    def control_shutdown(self):
-        pass
 
 
 @pytest.fixture
@@ -62,7 +39,7 @@ def keys(tmp_path):
 @needs_curve
 def test_control_answers_only_authorised_clients(keys, in_thread):
     server_keys, client_keys, intruder_keys = keys
-    server = ControlServer("tcp://127.0.0.1:*", Counter(), curve=server_keys)
+    server = ControlServer("tcp://127.0.0.1:*", Integrator(None), curve=server_keys)
     halt = in_thread(server.poll)
     try:
         for who in (None, intruder_keys):
@@ -71,7 +48,7 @@ def test_control_answers_only_authorised_clients(keys, in_thread):
                 stranger.request("set", "gain", 2.0)
             stranger.close()
         friend = ControlClient(server.address, timeout=3.0, curve=client_keys)
-        assert friend.request("status")["state"] == {"gain": 0.5}   # strangers changed nothing
+        assert friend.request("status")["state"]["gain"] == 0.5   # strangers changed nothing
         assert friend.request("set", "gain", 1.0)["ok"]
         friend.close()
         assert server.requests == 2
@@ -109,7 +86,7 @@ def test_public_binds_without_keys_are_refused_naming_the_address(address):
         TelemetryPublisher("x", address)
     assert address in str(err.value)
     with pytest.raises(ValueError, match="needs CURVE keys"):
-        ControlServer(address, Counter())
+        ControlServer(address, Integrator(None))
 
 
 def test_local_addresses():
