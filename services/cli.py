@@ -7,6 +7,8 @@
 ``rtfa service X``  run one service (sim-wfs, sim-camera, dm-sink, rtfa-worker) in the foreground
 ``rtfa config dump``  print the effective config
 ``rtfa stream …``   inspect shared-memory streams
+``rtfa telemetry watch|record``, ``rtfa relay get|serve``, ``rtfa ctl …``  operator clients
+``rtfa reproduce NAME|all``  the paper's experiments
 """
 from __future__ import annotations
 
@@ -15,10 +17,12 @@ import json
 import sys
 import time
 
+from experiments.cli import add_reproduce_command
 from streams.cli import add_stream_commands
 
 from .base import State, lock_holder, read_status, run_dir_of, run_service
 from .config import ConfigError, dump, load
+from .ops_cli import add_commands as add_operator_commands
 from .supervisor import SERVICES, service_class
 
 
@@ -129,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     config_dump.set_defaults(func=cmd_config_dump)
 
     add_stream_commands(sub)
+    add_operator_commands(sub)
+    add_reproduce_command(sub)
     return parser
 
 
