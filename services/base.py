@@ -8,6 +8,8 @@ A service subclasses :class:`Service` and overrides a few hooks:
   again.
 - ``shutdown()``: release the hardware/DM channel (policy hold/zero).
 - ``status()``: counters published with the state.
+- ``telemetry_messages()``: the topics it publishes besides ``state`` (counters, estimate,
+  timing, dm), each sent on change and at least every 10 s.
 
 The base does the rest once: a PID lock per named instance, SIGINT/SIGTERM → clean exit within
 the loop's wait (< 2 s), UTC-timestamped logs with a priority on stderr, a status file (JSON,
@@ -218,6 +220,9 @@ class Service:
         self.telemetry = None   # a services.telemetry.TelemetryPublisher when configured
         self.control = None     # a services.control.ControlServer when configured
         self._notified_ready = False
+        self._throttles = {}
+        self._watchdog_s = sdnotify.watchdog_interval()
+        self._next_watchdog = 0.0
 
     # ------------------------------------------------------------------ hooks
     def connect(self) -> bool:
@@ -235,6 +240,11 @@ class Service:
         """Counters and settings published with the state."""
         return {}
 
+    def telemetry_messages(self) -> dict[str, dict]:
+        """topic -> payload of the telemetry besides ``state`` (default: ``counters`` = the
+        status); a ``state`` entry adds fields to the state message."""
+        return {"counters": self.status()}
+
     # ------------------------------------------------------------------ machinery
     section = None   # the [section] of this service's settings (control/telemetry endpoints)
 
@@ -243,7 +253,8 @@ class Service:
             self.log.info(f"state {self.state.name} -> {state.name}")
             self.state = state
             self.publish(force=True)
-            ready = state in (State.READY, State.OPERATING) and not self._notified_ready
+            # systemd READY once serving (endpoints up), also while waiting for inputs
+            ready = state >= State.NOTCONNECTED and not self._notified_ready
             self._notified_ready |= ready
             sdnotify.notify(ready=ready, status=state.name)
 
@@ -252,13 +263,18 @@ class Service:
         section = getattr(self.config, self.section) if self.section else None
         telemetry = getattr(section, "telemetry", "")
         control = getattr(section, "control", "")
+        net = self.config.network
+        curve = None
+        if net.curve_secret_key_file:
+            from .telemetry import CurveConfig
+            curve = CurveConfig(net.curve_secret_key_file, net.curve_authorized_clients_dir)
         if telemetry:
             from .telemetry import TelemetryPublisher
-            self.telemetry = TelemetryPublisher(self.name, telemetry)
+            self.telemetry = TelemetryPublisher(self.name, telemetry, net.telemetry_hwm, curve)
             self.log.notice(f"telemetry on {self.telemetry.address}")
         if control:
             from .control import ControlServer
-            self.control = ControlServer(control, self)
+            self.control = ControlServer(control, self, curve)
             self.log.notice(f"control on {self.control.address}")
 
     def _close_endpoints(self) -> None:
@@ -284,7 +300,27 @@ class Service:
                    "time": time.time(), **self.status()}
         write_json_atomic(status_path(self.run_dir, self.instance), payload)
         if self.telemetry is not None:
-            self.telemetry.publish("state", payload)
+            self._publish_telemetry(force)
+
+    def _kick_watchdog(self) -> None:
+        """WATCHDOG=1 every half ``WatchdogSec`` while the loop turns (systemd restarts a hung
+        service)."""
+        now = time.monotonic()
+        if self._watchdog_s and now >= self._next_watchdog:
+            self._next_watchdog = now + self._watchdog_s / 2
+            sdnotify.notify(watchdog=True)
+
+    def _publish_telemetry(self, force: bool) -> None:
+        """Each topic on change and at least every 10 s (``state`` also on every change)."""
+        from .telemetry import Throttle
+        messages = self.telemetry_messages()
+        messages["state"] = {"state": int(self.state), "state_name": self.state.name,
+                             "instance": self.instance, "pid": os.getpid(),
+                             **messages.get("state", {})}
+        for topic, payload in messages.items():
+            throttle = self._throttles.setdefault(topic, Throttle(0.0, 10.0))
+            if throttle.due(payload) or force:
+                self.telemetry.publish(topic, payload)
 
     def run(self) -> int:
         """Lock, install signal handlers, loop until stopped; the process exit code."""
@@ -317,6 +353,7 @@ class Service:
                 if self.control is not None:
                     self.control.poll(0)
                 self.publish()
+                self._kick_watchdog()
         except Exception as exc:  # noqa: BLE001 - a crash is logged, then FAILURE/exit 1
             self.log.error(f"{type(exc).__name__}: {exc}")
             import traceback
@@ -328,11 +365,13 @@ class Service:
             try:
                 self.shutdown()
             finally:
-                self._close_endpoints()
                 self.state = State.SHUTDOWN if code == 0 else State.FAILURE
-                self.publish(force=True)
-                self.log.notice("stopped")
-                self._lock.release()
+                try:
+                    self.publish(force=True)
+                finally:
+                    self._close_endpoints()
+                    self.log.notice("stopped")
+                    self._lock.release()
         return code
 
     def on_connected(self) -> None:

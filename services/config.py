@@ -73,6 +73,8 @@ class SimWFSConfig:
                             help="bench pacing: stay at most this many frames ahead of the "
                                  "worker (0 = off, a real clock)")
     frames: int = setting(0, min=0, help="stop after this many frames (0 = run until stopped)")
+    telemetry: str = setting("", help="ZeroMQ PUB telemetry endpoint, e.g. tcp://127.0.0.1:7701 "
+                                      "('' = none)")
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,8 @@ class SimCameraConfig:
     """The simulated science camera."""
 
     input_timeout_s: float = setting(1.0, min=0.01, max=60.0)
+    telemetry: str = setting("", help="ZeroMQ PUB telemetry endpoint, e.g. tcp://127.0.0.1:7702 "
+                                      "('' = none)")
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,10 @@ class DMSinkConfig:
                                          help="share of clipped actuators counted as saturated")
     saturation_frames: int = setting(10, min=1,
                                      help="consecutive saturated updates that trip the loop")
+    control: str = setting("", help="ZeroMQ REP control endpoint, e.g. tcp://127.0.0.1:7713 "
+                                    "('' = none)")
+    telemetry: str = setting("", help="ZeroMQ PUB telemetry endpoint, e.g. tcp://127.0.0.1:7703 "
+                                      "('' = none)")
 
 
 @dataclass(frozen=True)
@@ -139,9 +147,23 @@ class WorkerConfig:
                                              "exceeds this, rad (0 = off)")
     exit_policy: Literal["hold", "zero"] = setting("hold", help="DM channel on exit")
     restore_state: bool = setting(True, help="restore the saved integrator/estimate on start")
-    control: str = setting("", help="ZeroMQ REP control endpoint, e.g. tcp://127.0.0.1:7710 "
+    control: str = setting("", help="ZeroMQ REP control endpoint, e.g. tcp://127.0.0.1:7714 "
                                     "('' = none)")
-    telemetry: str = setting("", help="ZeroMQ PUB telemetry endpoint ('' = none)")
+    telemetry: str = setting("", help="ZeroMQ PUB telemetry endpoint, e.g. tcp://127.0.0.1:7704 "
+                                      "('' = none)")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """ZeroMQ settings shared by every service's telemetry and control sockets."""
+
+    curve_secret_key_file: str = setting("", help="this server's CURVE .key_secret; needed to "
+                                                  "bind any non-loopback address")
+    curve_authorized_clients_dir: str = setting("", help="directory of the client public .key "
+                                                         "files CURVE lets in")
+    telemetry_hwm: int = setting(1000, min=1, max=1_000_000,
+                                 help="telemetry messages queued per subscriber before it "
+                                      "misses some (counted as telemetry_drops)")
 
 
 @dataclass(frozen=True)
@@ -159,7 +181,7 @@ class SupervisorConfig:
 SERVICE_SECTIONS: dict[str, type] = {
     "streams": StreamsConfig, "run": RunConfig, "sim_wfs": SimWFSConfig,
     "sim_camera": SimCameraConfig, "dm_sink": DMSinkConfig, "algorithm": AlgorithmConfig,
-    "worker": WorkerConfig, "supervisor": SupervisorConfig,
+    "worker": WorkerConfig, "supervisor": SupervisorConfig, "network": NetworkConfig,
 }
 
 
@@ -389,6 +411,33 @@ def check_deployment(config) -> None:
     size = config.algorithm.region_size
     if size % 2 == 0:
         raise ConfigError(f"algorithm.region_size: must be odd, got {size}")
+    check_endpoints(config)
+
+
+ENDPOINT_SECTIONS = ("sim_wfs", "sim_camera", "dm_sink", "worker")
+_ENDPOINT = re.compile(r"^(tcp://(\[[^\]]+\]|[^:/\s]+):(\d+|\*)|ipc://\S+|inproc://\S+)$")
+
+
+def check_endpoints(config) -> None:
+    """Every ``<section>.telemetry``/``.control`` is a ZeroMQ endpoint; a non-loopback one needs
+    both CURVE settings of ``[network]`` (a public interface must authenticate its clients)."""
+    from .telemetry import is_local_address
+    net = config.network
+    if bool(net.curve_secret_key_file) != bool(net.curve_authorized_clients_dir):
+        raise ConfigError("network.curve_secret_key_file and network.curve_authorized_clients_dir "
+                          "go together: set both or neither")
+    for section in ENDPOINT_SECTIONS:
+        for key in ("telemetry", "control"):
+            address = getattr(getattr(config, section), key, "")
+            if not address:
+                continue
+            if not _ENDPOINT.match(address):
+                raise ConfigError(f"{section}.{key}: {address!r} is not a ZeroMQ endpoint "
+                                  "(tcp://HOST:PORT, ipc://PATH)")
+            if not is_local_address(address) and not net.curve_secret_key_file:
+                raise ConfigError(f"{section}.{key}: {address!r} is not a loopback address; "
+                                  "binding it needs CURVE keys (network.curve_secret_key_file "
+                                  "and network.curve_authorized_clients_dir)")
 
 
 def dump(config) -> str:
