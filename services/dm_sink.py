@@ -12,6 +12,12 @@ Keywords on the combined stream (set after each write):
   know which combined frame holds its command); ``NSAT`` clipped actuators, ``SATFRAC`` their
   share; ``TRIPCNT`` bumps each time saturation above ``dm_sink.saturation_fraction`` lasted
   ``dm_sink.saturation_frames`` combinations: the worker opens its loop when it changes.
+
+Control (``dm_sink.control``): ``loop open`` trips every loop (bumps ``TRIPCNT``); ``loop
+close`` is refused (each controller closes its own loop); ``set saturation_fraction|
+saturation_frames``; ``zero`` trips the loops then zeroes channels 01..11 (never the flat, 00);
+``save`` writes the channels and the combined shape to ``<state_dir>/<instance>.state.npz`` (a
+snapshot: channels live in shared memory and survive a dm-sink restart, nothing is reloaded).
 """
 from __future__ import annotations
 
@@ -21,11 +27,14 @@ import time
 import numpy as np
 
 from rtfa.optics import PupilGrid
+from simulators.camera import bench_pupil
 from simulators.dm import DeformableMirror
 from streams import Stream, StreamFormatError
 
-from .base import Service, State
-from .config import DM_CHANNELS, channel_name
+from .base import Service, State, state_dir_of
+from .config import DM_CHANNELS, DMSinkConfig, channel_name
+from .control import Setting
+from .state import save_state, state_path
 
 INODE_CHECK_S = 1.0
 COMBINED_KEYWORDS = 32
@@ -37,13 +46,36 @@ def dm_command_shape(config) -> tuple[int, int]:
     return tuple(DeformableMirror(config.dm, grid).command_shape)
 
 
+def dm_support(config) -> np.ndarray:
+    """Boolean mask of the command elements that act on the beam: the pupil for the ideal DM
+    (an OPD map on the pupil grid), every actuator for the actuator DM."""
+    if config.dm.model == "ideal":
+        return bench_pupil(config.optics)[1] > 0
+    return np.ones(dm_command_shape(config), bool)
+
+
+def dm_stats(frame: np.ndarray, support: np.ndarray, stroke_limit: float) -> dict:
+    """The ``dm`` telemetry of a command frame (metres of OPD): ``rms_m`` over ``support``,
+    ``max_stroke_m`` = max |frame|, ``saturated_fraction`` of elements at ±``stroke_limit``."""
+    active = frame[support]
+    return {"rms_m": float(np.sqrt(np.mean(np.square(active, dtype=np.float64)))),
+            "max_stroke_m": float(np.max(np.abs(frame))),
+            "saturated_fraction": float(np.mean(np.abs(frame) >= frame.dtype.type(stroke_limit))),
+            "stroke_limit_m": float(stroke_limit)}
+
+
 class DMSink(Service):
     """Sums the DM channels into the combined stream, validating and clipping."""
 
     name = "dm-sink"
+    section = "dm_sink"
+    settable = {key: Setting.from_config(DMSinkConfig, key)
+                for key in ("saturation_fraction", "saturation_frames")}
 
     def __init__(self, config, instance=None):
         super().__init__(config, instance)
+        self.settings = {key: getattr(config.dm_sink, key) for key in self.settable}
+        self.support = dm_support(config)
         self.shape = dm_command_shape(config)
         self.stroke = float(config.dm.stroke_limit)
         self.channels: list[Stream] = []
@@ -51,7 +83,7 @@ class DMSink(Service):
         self._good = np.zeros((DM_CHANNELS,) + self.shape, np.float32)
         self._used = np.zeros(DM_CHANNELS, np.int64)
         self._scratch = np.empty(self.shape, np.float32)
-        self._total = np.empty(self.shape, np.float32)
+        self._total = np.zeros(self.shape, np.float32)
         self._last_sum = -1
         self._next_inode_check = 0.0
         self.combinations = 0
@@ -145,18 +177,68 @@ class DMSink(Service):
             kw[f"C{i:02d}"] = int(self._used[i])
 
     def _track_saturation(self, fraction: float) -> None:
-        if fraction > self.config.dm_sink.saturation_fraction:
+        if fraction > self.settings["saturation_fraction"]:
             self.saturated_run += 1
         else:
             self.saturated_run = 0
-        if self.saturated_run >= self.config.dm_sink.saturation_frames:
-            self.trips += 1
+        if self.saturated_run >= self.settings["saturation_frames"]:
             self.saturated_run = 0
-            self.combined.keywords["TRIPCNT"] = self.trips
-            self.log.warning(f"sustained saturation: {fraction:.1%} of actuators at the stroke "
-                             f"limit for {self.config.dm_sink.saturation_frames} updates; "
-                             "tripping the loops (TRIPCNT "
-                             f"{self.trips})")
+            self._trip(f"sustained saturation: {fraction:.1%} of actuators at the stroke limit "
+                       f"for {self.settings['saturation_frames']} updates")
+
+    def _trip(self, why: str) -> None:
+        """Open every loop writing into this DM: bump ``TRIPCNT``."""
+        self.trips += 1
+        self.combined.keywords["TRIPCNT"] = self.trips
+        self.log.warning(f"{why}; tripping the loops (TRIPCNT {self.trips})")
+
+    # ------------------------------------------------------------------ control
+    def control_status(self) -> dict:
+        return {"state": self.state.name, **self.status(), **self.settings,
+                **dm_stats(self._total, self.support, self.stroke)}
+
+    def control_loop(self, state: str) -> None:
+        if state != "open":
+            raise ValueError("the dm-sink has no loop to close: close each controller's own "
+                             "loop (rtfa ctl --service worker loop close)")
+        self._require_connected()
+        self._trip("loop open requested")
+
+    def control_set(self, key: str, value) -> None:
+        self.settings[key] = value
+        self.log.notice(f"setting {key} = {value}")
+
+    def control_zero(self) -> None:
+        """Trip the loops, then zero channels 01..11 and recombine (the flat, 00, stays)."""
+        self._require_connected()
+        self._trip("zero requested")
+        zeros = np.zeros(self.shape, np.float32)
+        for s in self.channels[1:]:
+            s.write(zeros)
+        self._combine()
+        self.log.notice(f"channels 01..{DM_CHANNELS - 1:02d} zeroed")
+
+    def control_save(self) -> None:
+        self._require_connected()
+        path = state_path(state_dir_of(self.config), self.instance)
+        save_state(path, {"channels": self._good, "combined": self._total},
+                   {"stroke_limit": self.stroke, "channels_cnt0": self._used.tolist()})
+        self.log.notice(f"channels and combined DM saved to {path}")
+
+    def control_shutdown(self) -> None:
+        self.request_stop()
+
+    def _require_connected(self) -> None:
+        if self.combined is None:
+            raise RuntimeError("the DM streams are not created yet")
+
+    def telemetry_messages(self) -> dict[str, dict]:
+        """state: the saturation settings; counters; dm: the combined shape (:func:`dm_stats`;
+        ``saturated_actuators`` clipped by the last combination)."""
+        return {"state": dict(self.settings),
+                "counters": self.status(),
+                "dm": {**dm_stats(self._total, self.support, self.stroke),
+                       "saturated_actuators": self.nsat}}
 
     def on_connected(self) -> None:
         self.set_state(State.OPERATING)

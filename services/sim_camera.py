@@ -30,6 +30,7 @@ class SimCamera(Service):
     """Images each true-phase frame through the NCPA, the DM and the coronagraph."""
 
     name = "sim-camera"
+    section = "sim_camera"
 
     def __init__(self, config, instance=None):
         super().__init__(config, instance)

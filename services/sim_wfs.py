@@ -33,6 +33,7 @@ class SimWFS(Service):
     """Writes the measured and true AO-residual phase streams at the frame clock."""
 
     name = "sim-wfs"
+    section = "sim_wfs"
 
     def __init__(self, config, instance=None):
         super().__init__(config, instance)
@@ -136,6 +137,15 @@ class SimWFS(Service):
         return {"frames": self.frames, "late": self.late, "paced_waits": self.paced_waits,
                 "rate_hz": (self.frames - 1) / elapsed if elapsed > 0 else None,
                 "clock_started": self._clock_start is not None}
+
+    def telemetry_messages(self) -> dict[str, dict]:
+        """counters (frames written, late ticks, paced waits); timing: the measured frame rate
+        over the run and the configured one, Hz."""
+        status = self.status()
+        return {"counters": {k: status[k] for k in ("frames", "late", "paced_waits")},
+                "timing": {"rate_hz": status["rate_hz"],
+                           "target_rate_hz": self.config.sim_wfs.rate_hz,
+                           "clock_started": status["clock_started"]}}
 
     def shutdown(self) -> None:
         for s in (self.wfs, self.truth, self.pace):

@@ -36,12 +36,13 @@ from streams import Stream
 from .base import Disconnected, Service, State, state_dir_of
 from .config import PROGRESS_KEYWORD, AlgorithmConfig, channel_name
 from .control import Setting
-from .dm_sink import dm_command_shape
+from .dm_sink import dm_command_shape, dm_stats, dm_support
 from .state import load_state, save_state, state_path
 
 LATENCY_BIN_US = 10
 LATENCY_BINS = 10_000          # 10 us bins up to 100 ms
 READ_WAIT_S = 0.2
+TIMING_WINDOW_S = 1.0          # the timing topic's percentiles cover the last second
 LIVE_SETTINGS = {"gain": "gain", "leak": "leak", "tc": "batch_frames", "method": "method",
                  "model": "model"}   # control key -> [algorithm] field
 
@@ -73,6 +74,7 @@ class LatencyHistogram:
 
     def __init__(self):
         self.counts = np.zeros(LATENCY_BINS, np.int64)
+        self._mark = self.counts.copy()
 
     def add(self, seconds: float) -> None:
         self.counts[min(max(int(seconds * 1e6) // LATENCY_BIN_US, 0), LATENCY_BINS - 1)] += 1
@@ -83,6 +85,13 @@ class LatencyHistogram:
             return None
         index = int(np.searchsorted(np.cumsum(self.counts), math.ceil(q / 100 * total)))
         return float((index + 1) * LATENCY_BIN_US)
+
+    def window_percentiles_us(self, qs=(50, 99)) -> list[float | None]:
+        """Percentiles (µs) of the samples added since the previous call."""
+        window = LatencyHistogram()
+        np.subtract(self.counts, self._mark, out=window.counts)
+        self._mark[:] = self.counts
+        return [window.percentile_us(q) for q in qs]
 
 
 class Worker(Service):
@@ -126,7 +135,12 @@ class Worker(Service):
         self._pending_cam = None
         self._last_input = time.monotonic()
         self.latency = LatencyHistogram()
-        self.counters = dict(paired=0, unpaired=0, dropped=0, rejected=0, discarded=0,
+        self.accumulate_time = LatencyHistogram()
+        self._timing, self._timing_at = {}, -math.inf
+        self.last_condition = self.last_estimate_rms = self.last_residual = None
+        self.last_method = None
+        self.dm_support = dm_support(config)
+        self.counters = dict(frames=0, paired=0, unpaired=0, dropped=0, rejected=0, discarded=0,
                              updates=0, opened=0, solves=0)
         self.last_frame = 0
         self.solve_ms = None
@@ -281,6 +295,7 @@ class Worker(Service):
                 return
         now_ns = time.clock_gettime_ns(time.CLOCK_REALTIME)
         self._last_input = time.monotonic()
+        self.counters["frames"] += 1
         if info.writetime_ns:
             self.latency.add((now_ns - info.writetime_ns) * 1e-9)
         self.counters["dropped"] += info.lost
@@ -368,7 +383,10 @@ class Worker(Service):
                               "restarting the batch")
                 self._start_batch()
                 self._batch_dm = stamp[0]
-        if not self.accumulator.add(self._wfs, self._cam):
+        started = time.perf_counter()
+        taken = self.accumulator.add(self._wfs, self._cam)
+        self.accumulate_time.add(time.perf_counter() - started)
+        if not taken:
             self.counters["rejected"] += 1
             self.log.warning(f"frame {n} rejected: non-finite WFS or camera values")
             return
@@ -442,6 +460,8 @@ class Worker(Service):
         self.last_coefficients = result.coefficients
         self.last_estimate_rms = estimate_rms
         self.last_residual = result.residual_rms
+        self.last_condition = result.condition_number
+        self.last_method = result.method
         self.counters["updates"] += 1
         self._write_channel(self._channel_frame(command))
         if self._save is None or self._save.done():
@@ -506,6 +526,41 @@ class Worker(Service):
                 "latency_p50_us": self.latency.percentile_us(50),
                 "latency_p99_us": self.latency.percentile_us(99),
                 "estimate_coefficients": [float(c) for c in self.last_coefficients]}
+
+    def telemetry_messages(self) -> dict[str, dict]:
+        """state: loop state and live settings; estimate: the last applied estimate
+        (coefficients and phi_rms in rad, residual_rms in photons/px/frame, condition number,
+        method, model); timing: per-frame accumulate time and camera-write → worker-read latency
+        p50/p99 in µs over the last second, last solve in ms; counters (``lost``: frames a reader
+        lost from its ring); dm: this worker's channel (see :func:`dm_stats`)."""
+        now = time.monotonic()
+        if now - self._timing_at >= TIMING_WINDOW_S:
+            self._timing_at = now
+            latency = self.latency.window_percentiles_us()
+            accumulate = self.accumulate_time.window_percentiles_us()
+            self._timing = {"accumulate_p50_us": accumulate[0], "accumulate_p99_us": accumulate[1],
+                            "latency_p50_us": latency[0], "latency_p99_us": latency[1],
+                            "solve_ms": self.solve_ms, "window_s": TIMING_WINDOW_S}
+        c = self.counters
+        command = self.integrator.command
+        if command is None:
+            command = np.zeros(self.command_shape)
+        return {
+            "state": {"loop_state": "closed" if self.loop_closed else "open", **self.settings},
+            "estimate": {"updates": c["updates"], "coefficients": self.last_coefficients,
+                         "phi_rms": self.last_estimate_rms, "residual_rms": self.last_residual,
+                         "condition": self.last_condition, "method": self.last_method,
+                         "model": self.settings["model"]},
+            "timing": self._timing,
+            "counters": {"frames": c["frames"], "paired": c["paired"], "unpaired": c["unpaired"],
+                         "lost": c["dropped"], "rejected": c["rejected"],
+                         "discarded": c["discarded"], "updates": c["updates"],
+                         "solves": c["solves"], "opened": c["opened"],
+                         "accumulated": self.accumulator.frames, "frame": self.last_frame},
+            "dm": {"channel": self.config.worker.channel,
+                   **dm_stats(np.reshape(command, self.command_shape), self.dm_support,
+                              self.config.dm.stroke_limit)},
+        }
 
     def shutdown(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
