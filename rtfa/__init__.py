@@ -8,7 +8,7 @@ star_pixel, region_center, region_size=13, coronagraph_order=2, star_photons=1.0
 precision="single")``
     Geometry, flux calibration (photons per frame entering the pupil) and the search region.
 ``Accumulator(model, basis, planet=None, form="phase", quadratic=True, second_order=False,
-weighting=False, max_frames=1000)``
+weighting=False, max_frames=1000, operating_point=None)``
     ``.add(wfs_phase, frame) -> bool`` (False: rejected as non-finite, counted in ``.rejected``),
     ``.frames``, ``.reset()``, ``.snapshot() -> Snapshot``, ``.solve(method, pixel=None)``,
     ``.min_frames(method)``. ``planet=(dy, dx)`` in lambda/D gives the FA model with the u^2 i_p
@@ -20,8 +20,9 @@ weighting=False, max_frames=1000)``
 ``EstimateResult``: coefficients, phase, planet_flux (contrast u^2), planet_photons,
     planet_flux_per_pixel, complex_coefficients, log_amplitude, pixel_coefficients,
     condition_number, residual_rms, consistency, underdetermined, method, form, frames, unknowns.
-``estimate(model, basis, wfs_phases, frames, method="joint", planet=None, **accumulator_options)``
-    Batch wrapper.
+``estimate(model, basis, wfs_phases, frames, method="joint", planet=None, relinearize=0,
+**accumulator_options)``
+    Batch wrapper; ``relinearize`` extra passes linearise about the previous estimate.
 ``Integrator(wavelength, gain=0.8, leak=0.0, stroke_limit=None, batch_frames=150, projection=None)``
     ``.update(estimate, accumulator=None) -> command`` adds +g phi_hat / k (the DM's OPD enters
     the wavefront with a minus sign, ``rtfa.optics.DM_SIGN``); ``.command``, ``.reset()`` /

@@ -27,12 +27,25 @@ def _check_real_map(name: str, value, shape) -> np.ndarray:
     return arr
 
 
+def _check_operating_point(value, n_modes: int) -> np.ndarray:
+    if value is None:
+        return np.zeros(n_modes)
+    arr = np.asarray(value)
+    if arr.shape != (n_modes,) or not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+        raise ValueError(f"operating_point must be ({n_modes},) real coefficients in rad (one per basis mode), "
+                         f"got shape {arr.shape} dtype {arr.dtype}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("operating_point holds non-finite coefficients")
+    return arr.astype(np.float64)
+
+
 class Snapshot:
     """An independent copy of accumulated frames, solvable in any thread."""
 
     def __init__(self, model: InstrumentModel, basis: np.ndarray, form: RegressionForm, rows, y,
-                 model_intensity, weighting: bool, rejected: int):
+                 model_intensity, weighting: bool, rejected: int, operating_point: np.ndarray):
         self.model, self.basis, self.form = model, basis, form
+        self.operating_point = operating_point
         self.rows, self.y, self.model_intensity = rows, y, model_intensity
         self.weighting, self.rejected = weighting, rejected
 
@@ -63,7 +76,7 @@ class Snapshot:
         form = self.form
         x, x_pix, cond, residual, under = solve_rows(form, self.rows, self.y, self.model_intensity, method,
                                                      self.weighting, pixel)
-        a = x[form.linear_columns]
+        a = x[form.linear_columns] + self.operating_point
         coefficients = np.real(a).astype(np.float64)
         phase = np.tensordot(coefficients, self.basis, axes=1)
         complex_kw = {}
@@ -106,6 +119,11 @@ class Accumulator:
     second_order : keep the second-order field term -phi_u^2/2 (phase form).
     weighting : photon-noise weights 1 / max(I_model, 1) (iteratively reweighted at solve time).
     max_frames : capacity; ``add`` raises once full (solve, then ``reset``).
+    operating_point : (K,) real coefficients a_0 (rad) of a prior NCPA estimate about which the
+        model is linearised: every field, the planet's included, carries exp(i sum_k a_0k psi_k),
+        the unknowns are the increments a - a_0, and the results report a_0 + increment. The
+        model's truncation error then scales with |a - a_0| instead of |a| (the offline
+        equivalent of what the closed loop does through the DM). None: a_0 = 0, the paper's model.
 
     Attributes
     ----------
@@ -114,15 +132,20 @@ class Accumulator:
     """
 
     def __init__(self, model: InstrumentModel, basis, planet=None, form: str = "phase", quadratic: bool = True,
-                 second_order: bool = False, weighting: bool = False, max_frames: int = 1000):
+                 second_order: bool = False, weighting: bool = False, max_frames: int = 1000,
+                 operating_point=None):
         self.model = model
         self.basis = model.check_basis(basis)
         if int(max_frames) != max_frames or max_frames < 1:
             raise ValueError(f"max_frames must be a positive integer, got {max_frames!r}")
+        self.operating_point = _check_operating_point(operating_point, len(self.basis))
         self.planet = None if planet is None else tuple(float(v) for v in planet)
         self.form = RegressionForm(len(self.basis), form, self.planet is not None, quadratic, second_order)
         tilt = None if self.planet is None else model.planet_tilt(self.planet)
-        self.fields = FieldStack(model, self.form.modulators(self.basis, tilt))
+        modulators = self.form.modulators(self.basis, tilt)
+        if np.any(self.operating_point):
+            modulators *= np.exp(1j * np.tensordot(self.operating_point, self.basis, axes=1))
+        self.fields = FieldStack(model, modulators)
         self.weighting = bool(weighting)
         self.max_frames = int(max_frames)
         n_pix = model.n_pixels
@@ -176,7 +199,8 @@ class Accumulator:
         """Copy the accumulated frames into an independent, solvable :class:`Snapshot`."""
         t = self.frames
         return Snapshot(self.model, self.basis, self.form, self._rows[:t].transpose(1, 0, 2).copy(),
-                        self._y[:t].T.copy(), self._model_intensity[:t].T.copy(), self.weighting, self.rejected)
+                        self._y[:t].T.copy(), self._model_intensity[:t].T.copy(), self.weighting, self.rejected,
+                        self.operating_point)
 
     def min_frames(self, method: str) -> int:
         """Fewest frames ``method`` needs."""
@@ -188,13 +212,25 @@ class Accumulator:
 
 
 def estimate(model: InstrumentModel, basis, wfs_phases, frames, method: str = "joint", planet=None,
-             **accumulator_options) -> EstimateResult:
-    """Batch wrapper: accumulate (T, N, N) WFS phases and (T, rows, cols) frames, then solve."""
+             relinearize: int = 0, **accumulator_options) -> EstimateResult:
+    """Batch wrapper: accumulate (T, N, N) WFS phases and (T, rows, cols) frames, then solve.
+
+    ``relinearize`` extra passes each re-accumulate the same frames with the model linearised
+    about the previous estimate (``operating_point``; Gauss-Newton on the exact intensity), which
+    removes the truncation bias of the small-aberration expansion (see docs/estimator.md).
+    """
     wfs_phases, frames = np.asarray(wfs_phases), np.asarray(frames)
     if wfs_phases.ndim != 3 or frames.ndim != 3 or len(wfs_phases) != len(frames):
         raise ValueError(f"wfs_phases (T, N, N) and frames (T, rows, cols) must pair up, got shapes "
                          f"{wfs_phases.shape} and {frames.shape}")
-    acc = Accumulator(model, basis, planet=planet, max_frames=max(len(frames), 1), **accumulator_options)
-    for phase, frame in zip(wfs_phases, frames):
-        acc.add(phase, frame)
-    return acc.solve(method)
+    if int(relinearize) != relinearize or relinearize < 0:
+        raise ValueError(f"relinearize must be an integer >= 0 (extra passes), got {relinearize!r}")
+    point = accumulator_options.pop("operating_point", None)
+    for _ in range(int(relinearize) + 1):
+        acc = Accumulator(model, basis, planet=planet, max_frames=max(len(frames), 1), operating_point=point,
+                          **accumulator_options)
+        for phase, frame in zip(wfs_phases, frames):
+            acc.add(phase, frame)
+        result = acc.solve(method)
+        point = result.coefficients
+    return result

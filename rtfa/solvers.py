@@ -71,7 +71,8 @@ class EstimateResult:
     pixel_coefficients: np.ndarray | None = None
     underdetermined: bool = False
     unknowns: np.ndarray | None = None
-    """The full solved x (complex for form='complex'); per pixel (S*S, n) for PL."""
+    """The full solved x (complex for form='complex'); per pixel (S*S, n) for PL. With an
+    operating point a_0 its linear block is the increment a - a_0 (coefficients are a_0 + it)."""
 
 
 def _normal_matrices(rows: np.ndarray, y: np.ndarray):

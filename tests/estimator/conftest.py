@@ -3,6 +3,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).parent))
 
@@ -38,3 +39,10 @@ def run(bench, basis):
 
 def relative_error(estimate, truth):
     return float(np.linalg.norm(np.asarray(estimate) - truth) / np.linalg.norm(truth))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def single_blas_thread():
+    """The estimator's GEMMs are small: one BLAS thread is fastest and spares the shared cores."""
+    with threadpool_limits(1):
+        yield

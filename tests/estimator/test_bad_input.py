@@ -89,3 +89,15 @@ def test_other_bad_settings(bench, model, basis):
         rtfa.InstrumentModel(**dict(bench.model_kwargs(), star_photons=0.0))
     with pytest.raises(ValueError, match="precision"):
         rtfa.InstrumentModel(**dict(bench.model_kwargs(), precision="half"))
+
+
+def test_operating_point_and_relinearize_are_checked(model, basis, run):
+    with pytest.raises(ValueError, match=r"operating_point must be \(4,\) real coefficients.*got shape \(3,\)"):
+        rtfa.Accumulator(model, basis, operating_point=np.zeros(3))
+    with pytest.raises(ValueError, match="operating_point must be.*complex"):
+        rtfa.Accumulator(model, basis, operating_point=np.zeros(4, complex))
+    with pytest.raises(ValueError, match="operating_point holds non-finite"):
+        rtfa.Accumulator(model, basis, operating_point=[0.0, np.nan, 0.0, 0.0])
+    residuals, images = run
+    with pytest.raises(ValueError, match="relinearize must be an integer >= 0"):
+        rtfa.estimate(model, basis, residuals[:5], images[:5], relinearize=-1)

@@ -146,3 +146,21 @@ def test_snapshot_is_independent_of_later_adds(model, basis, run):
         acc.add(phase, image)
     np.testing.assert_array_equal(snap.solve("joint").coefficients, before)
     assert not np.allclose(acc.solve("joint").coefficients, before)
+
+
+def test_operating_point_at_the_truth_leaves_no_increment(model, basis, run):
+    """Linearised about the true NCPA, the increment is ~0 and the result is the truth: the
+    operating point enters every field as exp(i phi_0), not as an offset added afterwards."""
+    acc = accumulate(model, basis, run, frames=100, operating_point=TRUE_A)
+    res = acc.solve("joint")
+    assert relative_error(res.coefficients, TRUE_A) < 1e-3
+    assert np.linalg.norm(res.unknowns[acc.form.linear_columns]) < 1e-3 * np.linalg.norm(TRUE_A)
+    np.testing.assert_allclose(res.phase, np.tensordot(res.coefficients, basis, axes=1))
+
+
+def test_relinearize_removes_the_truncation_bias(model, basis, run):
+    residuals, images = run
+    first = rtfa.estimate(model, basis, residuals[:200], images[:200], method="AL")
+    again = rtfa.estimate(model, basis, residuals[:200], images[:200], method="AL", relinearize=1)
+    assert relative_error(first.coefficients, TRUE_A) > 0.01
+    assert relative_error(again.coefficients, TRUE_A) < 1e-3
