@@ -40,13 +40,17 @@ def _check_operating_point(value, n_modes: int) -> np.ndarray:
 
 
 class Snapshot:
-    """An independent copy of accumulated frames, solvable in any thread."""
+    """An independent copy of accumulated frames, solvable in any thread.
+
+    ``rows`` (P, T, U), ``y`` and ``model_intensity`` (P, T) are pixel-major views of frame-major
+    copies (a plain memory copy, no transpose, at snapshot time).
+    """
 
     def __init__(self, model: InstrumentModel, basis: np.ndarray, form: RegressionForm, rows, y,
                  model_intensity, weighting: bool, rejected: int, operating_point: np.ndarray):
         self.model, self.basis, self.form = model, basis, form
         self.operating_point = operating_point
-        self.rows, self.y, self.model_intensity = rows, y, model_intensity
+        self.rows, self.y, self.model_intensity = rows.transpose(1, 0, 2), y.T, model_intensity.T
         self.weighting, self.rejected = weighting, rejected
 
     @property
@@ -198,9 +202,8 @@ class Accumulator:
     def snapshot(self) -> Snapshot:
         """Copy the accumulated frames into an independent, solvable :class:`Snapshot`."""
         t = self.frames
-        return Snapshot(self.model, self.basis, self.form, self._rows[:t].transpose(1, 0, 2).copy(),
-                        self._y[:t].T.copy(), self._model_intensity[:t].T.copy(), self.weighting, self.rejected,
-                        self.operating_point)
+        return Snapshot(self.model, self.basis, self.form, self._rows[:t].copy(), self._y[:t].copy(),
+                        self._model_intensity[:t].copy(), self.weighting, self.rejected, self.operating_point)
 
     def min_frames(self, method: str) -> int:
         """Fewest frames ``method`` needs."""

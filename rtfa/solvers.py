@@ -1,8 +1,9 @@
 """Solvers of the accumulated regression: PL (per pixel), AL (pixel average) and joint.
 
 All three start from the per-pixel augmented normal matrices ``M_p = [H_p, y_p]^H [H_p, y_p]``
-(one batched matrix product over the stored rows), after scaling every column of H to unit rms
-over the whole batch (equilibration; the joint normal matrix stays the sum over pixels).
+(one double-precision SYRK/HERK per pixel over the stored rows), after scaling every column of H
+to unit rms over the whole batch (equilibration; the joint normal matrix is the sum over pixels of
+the planet-eliminated M_p).
 
 - PL: each pixel alone, minimum-norm least squares (paper Sec. 2). Computed as the ridge limit
   ``(G + eps * mean(diag G) I)^-1 H^H y`` with eps = 1e-10 on the equilibrated columns, which is
@@ -19,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg import get_blas_funcs, get_lapack_funcs
 
 from rtfa.regression import RegressionForm
 
@@ -75,70 +76,92 @@ class EstimateResult:
     operating point a_0 its linear block is the increment a - a_0 (coefficients are a_0 + it)."""
 
 
-def _normal_matrices(rows: np.ndarray, y: np.ndarray):
-    """Per-pixel augmented normal matrices (P, U+1, U+1) of rows (P, T, U) and y (P, T)."""
-    p, t, u = rows.shape
-    aug = np.empty((p, t, u + 1), rows.dtype)
-    aug[..., :u] = rows
-    aug[..., u] = y
-    return np.matmul(np.conj(aug.transpose(0, 2, 1)), aug)
+def _normal_matrices(rows: np.ndarray, y: np.ndarray, scale: np.ndarray, root_weights: np.ndarray | None):
+    """Per-pixel augmented normal matrices M_p = W_p^H W_p, W_p = [H_p / scale, y_p] (rows weighted
+    by ``root_weights`` (P, T) if given), as (P, U+1, U+1) in double precision.
+
+    One pixel at a time (its (T, U+1) block stays in cache), one SYRK/HERK each: half the work of
+    a general product, and no (P, T, U) double-precision copy of the stored rows.
+    """
+    n_pix, frames, u = rows.shape
+    dtype = np.result_type(rows.dtype, np.float64)
+    work = np.empty((frames, u + 1), dtype)
+    inverse = 1.0 / scale
+    herk = get_blas_funcs("herk" if np.iscomplexobj(work) else "syrk", (work,))
+    out = np.empty((n_pix, u + 1, u + 1), dtype)
+    for p in range(n_pix):
+        np.multiply(rows[p], inverse, out=work[:, :u])
+        work[:, u] = y[p]
+        if root_weights is not None:
+            work *= root_weights[p][:, None]
+        # work.T is Fortran-ordered (no copy); trans=0 gives the upper triangle of conj(W^H W).
+        upper = herk(1.0, work.T, trans=0, lower=0)
+        np.add(np.conj(upper), upper.T, out=out[p])
+        out[p].flat[:: u + 2] = np.real(upper.diagonal())
+    return out
 
 
 def _ridge_solve(gram: np.ndarray, rhs: np.ndarray):
-    """Solve (G + ridge) x = rhs for a stack (..., U, U); returns x and cond estimates of H."""
-    u = gram.shape[-1]
+    """Solve (G + ridge) x = rhs for a stack (P, U, U) by Cholesky (LAPACK posv, one call per
+    system, in place in one Fortran-ordered buffer); returns x (P, U) and per-system cond
+    estimates of H (Cholesky-diagonal ratio)."""
+    n_sys, u, _ = gram.shape
     level = np.real(np.trace(gram, axis1=-2, axis2=-1)) / u
-    level = np.where(level > 0, level, 1.0)
-    reg = gram + (RIDGE * level)[..., None, None] * np.eye(u)
-    chol = np.linalg.cholesky(reg)
-    z = solve_triangular(chol, rhs[..., None], lower=True)
-    x = solve_triangular(np.conj(np.swapaxes(chol, -1, -2)), z, lower=False)[..., 0]
-    diag = np.abs(np.diagonal(chol, axis1=-2, axis2=-1))
-    return x, diag.max(axis=-1) / diag.min(axis=-1)
+    ridge = RIDGE * np.where(level > 0, level, 1.0)
+    dtype = np.result_type(gram, rhs)
+    posv = get_lapack_funcs("posv", (gram,))
+    work = np.empty((u, u), dtype, order="F")
+    diagonal = work.reshape(-1, order="F")[:: u + 1]
+    x = np.empty((n_sys, u), dtype)
+    cond = np.empty(n_sys)
+    for p in range(n_sys):
+        work[...] = gram[p]
+        diagonal += ridge[p]
+        factor, x[p], info = posv(work, rhs[p], lower=0, overwrite_a=1, overwrite_b=0)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"normal matrix of system {p} is not positive definite (posv info {info})")
+        diag = np.abs(np.diagonal(factor))
+        cond[p] = diag.max() / diag.min()
+    return x, cond
 
 
 def _residual_ms(aug_gram: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Sum of squared residuals ||y - H x||^2 per pixel from augmented normal matrices."""
     u = aug_gram.shape[-1] - 1
     g, r, yy = aug_gram[..., :u, :u], aug_gram[..., :u, u], aug_gram[..., u, u]
-    quad = np.einsum("...i,...ij,...j->...", np.conj(x), g, x)
-    return np.maximum(np.real(yy - 2 * np.real(np.einsum("...i,...i->...", np.conj(x), r)) + quad), 0.0)
+    quad = np.real(np.sum(np.conj(x) * (g @ x[..., None])[..., 0], axis=-1))
+    return np.maximum(np.real(yy) - 2 * np.real(np.sum(np.conj(x) * r, axis=-1)) + quad, 0.0)
 
 
-def _solve_joint(rows: np.ndarray, y: np.ndarray, scale: np.ndarray, root_weights: np.ndarray | None,
-                 planet: int | None):
-    """Common x with one u^2 per pixel eliminated (Schur complement: project each pixel's planet
-    column out of its rows and y), then ONE normal matrix over all pixels' rows.
+def _solve_joint(normals: np.ndarray, planet: int | None):
+    """Common x with one u^2 per pixel eliminated: each pixel's augmented normal matrix is
+    Schur-reduced on its planet column (the same as projecting that column out of its rows and
+    y), the reduced matrices are summed over pixels, and ONE system n_unknowns - 1 wide is solved.
+    The planet column, when there is one, is column 0 (``RegressionForm``).
 
-    ``rows`` (P, T, U) as stored; they are equilibrated by ``scale`` and weighted by
-    ``root_weights`` (P, T) on the way into one double-precision work array. Returns
-    (x per pixel (P, U) in equilibrated units, cond, sum of squared residuals).
+    Returns (x per pixel (P, U) in equilibrated units, cond, sum of squared residuals).
     """
-    n_pix, frames, u = rows.shape
-    common = np.arange(u) if planet is None else np.delete(np.arange(u), planet)
-    aug = np.empty((n_pix, frames, len(common) + 1), np.result_type(rows.dtype, np.float64))
-    np.divide(rows[..., common], scale[common], out=aug[..., :-1])
-    aug[..., -1] = y
-    if root_weights is not None:
-        aug *= root_weights[..., None]
-    if planet is not None:
-        p = rows[..., planet] / scale[planet]  # (P, T)
-        if root_weights is not None:
-            p = p * root_weights
-        pp = np.real(np.einsum("pt,pt->p", np.conj(p), p))
-        pp_safe = np.where(pp > 0, pp, np.inf)
-        proj = np.einsum("pt,ptu->pu", np.conj(p), aug) / pp_safe[:, None]  # (P, Uc + 1)
-        aug -= p[..., None] * proj[:, None, :]
-    flat = aug.reshape(n_pix * frames, -1)
-    normal = np.conj(flat.T) @ flat
+    n_pix, size, _ = normals.shape
+    if planet is None:
+        normal = normals.sum(axis=0)
+    else:
+        if planet != 0:
+            raise ValueError(f"the planet column must be column 0, got {planet}")
+        column = normals[:, 1:, 0]  # (P, Uc + 1): <w_j, p> for the common columns and y
+        pp = np.real(normals[:, 0, 0])
+        proj = np.conj(column) / np.where(pp > 0, pp, np.inf)[:, None]  # <p, w_j> / <p, p>
+        # sum_p (M_p - <w, p><p, w> / <p, p>) on the common block: one (Uc+1, P) @ (P, Uc+1) GEMM.
+        normal = normals[:, 1:, 1:].sum(axis=0) - column.T @ proj
     gram, rhs = normal[:-1, :-1], normal[:-1, -1]
     eig = np.linalg.eigvalsh(gram)
-    x_common, _ = _ridge_solve(gram, rhs)
+    x_common = _ridge_solve(gram[None], rhs[None])[0][0]
     cond = float(np.sqrt(max(eig[-1], 0.0) / eig[0])) if eig[0] > 0 else float("inf")
-    x = np.zeros((n_pix, u), dtype=np.result_type(aug.dtype, x_common.dtype))
-    x[:, common] = x_common
-    if planet is not None:
-        x[:, planet] = proj[:, -1] - proj[:, :-1] @ x_common
+    x = np.zeros((n_pix, size - 1), dtype=np.result_type(normal.dtype, x_common.dtype))
+    if planet is None:
+        x[:] = x_common
+    else:
+        x[:, 1:] = x_common
+        x[:, 0] = proj[:, -1] - proj[:, :-1] @ x_common
     ssr = _residual_ms(normal, x_common).sum()
     return x, cond, ssr
 
@@ -175,17 +198,15 @@ def solve_rows(form: RegressionForm, rows: np.ndarray, y: np.ndarray, model_inte
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     n_pix, frames, n_unk = rows.shape
-    scale = np.sqrt(np.einsum("ptu,ptu->u", np.conj(rows), rows, dtype=rows.dtype).real / (n_pix * frames))
+    power = np.abs(rows) ** 2 if np.iscomplexobj(rows) else np.square(rows)
+    scale = np.sqrt(power.sum(axis=(0, 1), dtype=np.float64) / (n_pix * frames))
     scale = np.where(scale > 0, scale, 1.0).astype(np.float64)
     y = y.astype(np.float64)
 
     def run(root_weights):
+        aug = _normal_matrices(rows, y, scale, root_weights)
         if method == "joint":
-            return _solve_joint(rows, y, scale, root_weights, form.planet_column)
-        h, target = rows / scale, y
-        if root_weights is not None:
-            h, target = h * root_weights[..., None], y * root_weights
-        aug = _normal_matrices(h, target)
+            return _solve_joint(aug, form.planet_column)
         x, cond = _ridge_solve(aug[:, :n_unk, :n_unk], aug[:, :n_unk, n_unk])
         return x, float(cond.max()), _residual_ms(aug, x).sum()
 
