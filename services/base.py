@@ -270,7 +270,8 @@ class Service:
             curve = CurveConfig(net.curve_secret_key_file, net.curve_authorized_clients_dir)
         if telemetry:
             from .telemetry import TelemetryPublisher
-            self.telemetry = TelemetryPublisher(self.name, telemetry, net.telemetry_hwm, curve)
+            self.telemetry = TelemetryPublisher(self.name, telemetry, net.telemetry_hwm, curve,
+                                                sndbuf=net.telemetry_sndbuf)
             self.log.notice(f"telemetry on {self.telemetry.address}")
         if control:
             from .control import ControlServer

@@ -164,6 +164,9 @@ class NetworkConfig:
     telemetry_hwm: int = setting(1000, min=1, max=1_000_000,
                                  help="telemetry messages queued per subscriber before it "
                                       "misses some (counted as telemetry_drops)")
+    telemetry_sndbuf: int = setting(0, min=0, max=1 << 30,
+                                    help="kernel send buffer per telemetry subscriber, bytes "
+                                         "(0 = OS default); small bounds a slow viewer's lag")
 
 
 @dataclass(frozen=True)

@@ -195,12 +195,17 @@ class TelemetryPublisher:
         (``publish`` returns False and counts a drop).
     curve : CURVE server keys, or None on loopback.
     heartbeat_s : ZMTP ping interval; a peer silent for 3× this is disconnected.
+    sndbuf : kernel send buffer per subscriber connection, bytes (0: the OS default, which
+        autotunes to megabytes). A small one bounds how stale a slow subscriber's messages get
+        and makes a stuck one overflow (counted) before the heartbeat disconnects it.
     """
 
     def __init__(self, service: str, address: str = "tcp://127.0.0.1:7704", hwm: int = 1000,
-                 curve: CurveConfig | None = None, heartbeat_s: float = 1.0):
+                 curve: CurveConfig | None = None, heartbeat_s: float = 1.0, sndbuf: int = 0):
         if int(hwm) < 1:
             raise ValueError(f"hwm={hwm} must be >= 1 message")
+        if int(sndbuf) < 0:
+            raise ValueError(f"sndbuf={sndbuf} must be >= 0 bytes (0 = the OS default)")
         self.service = service
         self.drops = 0
         self._seq = dict.fromkeys(TOPICS, 0)
@@ -213,6 +218,8 @@ class TelemetryPublisher:
             sock.maxmsgsize = MAX_MESSAGE_BYTES
             sock.heartbeat_ivl = int(heartbeat_s * 1000)
             sock.heartbeat_timeout = int(3 * heartbeat_s * 1000)
+            if sndbuf:
+                sock.sndbuf = int(sndbuf)
             self.address = bind(sock, address, curve)
         except BaseException:
             sock.close(0)

@@ -138,7 +138,7 @@ class Worker(Service):
         self.accumulate_time = LatencyHistogram()
         self._timing, self._timing_at = {}, -math.inf
         self.last_condition = self.last_estimate_rms = self.last_residual = None
-        self.last_method = None
+        self.last_method = self.last_planet_flux = None
         self.dm_support = dm_support(config)
         self.counters = dict(frames=0, paired=0, unpaired=0, dropped=0, rejected=0, discarded=0,
                              updates=0, opened=0, solves=0)
@@ -462,6 +462,7 @@ class Worker(Service):
         self.last_residual = result.residual_rms
         self.last_condition = result.condition_number
         self.last_method = result.method
+        self.last_planet_flux = result.planet_flux
         self.counters["updates"] += 1
         self._write_channel(self._channel_frame(command))
         if self._save is None or self._save.done():
@@ -530,9 +531,10 @@ class Worker(Service):
     def telemetry_messages(self) -> dict[str, dict]:
         """state: loop state and live settings; estimate: the last applied estimate
         (coefficients and phi_rms in rad, residual_rms in photons/px/frame, condition number,
-        method, model); timing: per-frame accumulate time and camera-write → worker-read latency
-        p50/p99 in µs over the last second, last solve in ms; counters (``lost``: frames a reader
-        lost from its ring); dm: this worker's channel (see :func:`dm_stats`)."""
+        method, model, planet_flux: the FA model's planet/star contrast u^2, else None);
+        timing: per-frame accumulate time and camera-write → worker-read latency p50/p99 in µs
+        over the last second, last solve in ms; counters (``lost``: frames a reader lost from
+        its ring); dm: this worker's channel (see :func:`dm_stats`)."""
         now = time.monotonic()
         if now - self._timing_at >= TIMING_WINDOW_S:
             self._timing_at = now
@@ -550,7 +552,7 @@ class Worker(Service):
             "estimate": {"updates": c["updates"], "coefficients": self.last_coefficients,
                          "phi_rms": self.last_estimate_rms, "residual_rms": self.last_residual,
                          "condition": self.last_condition, "method": self.last_method,
-                         "model": self.settings["model"]},
+                         "model": self.settings["model"], "planet_flux": self.last_planet_flux},
             "timing": self._timing,
             "counters": {"frames": c["frames"], "paired": c["paired"], "unpaired": c["unpaired"],
                          "lost": c["dropped"], "rejected": c["rejected"],
