@@ -27,13 +27,6 @@ class NamedSemaphore:
         """``sem_post``."""
         self._sem.release()
 
-    def post_capped(self, cap: int) -> bool:
-        """Post only while the value is below ``cap``; return whether it posted."""
-        if self._sem.value < cap:
-            self._sem.release()
-            return True
-        return False
-
     def value(self) -> int:
         """``sem_getvalue``."""
         return self._sem.value

@@ -12,6 +12,8 @@ import errno
 import os
 import time
 
+from .layout import SEM_T_SIZE
+
 
 def _load_libc() -> ctypes.CDLL:
     libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
@@ -37,6 +39,7 @@ _sem_getvalue.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_int)]
 _sem_getvalue.restype = ctypes.c_int
 
 
+
 class _Timespec(ctypes.Structure):
     _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
 
@@ -44,6 +47,27 @@ class _Timespec(ctypes.Structure):
 _sem_timedwait = _libc.sem_timedwait
 _sem_timedwait.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Timespec)]
 _sem_timedwait.restype = ctypes.c_int
+
+
+def _value_word_is_count() -> bool:
+    """True when a glibc ``sem_t``'s first 32-bit word is its count, as sem_getvalue reports.
+
+    glibc >= 2.21 on 64-bit keeps ``uint64 data`` = count | nwaiters << 32 at offset 0; checked
+    here on a scratch semaphore, so the writer can read the counts without a call per semaphore.
+    """
+    scratch = (ctypes.c_uint32 * (SEM_T_SIZE // 4))()
+    if _sem_init(scratch, 1, 0) != 0:
+        return False
+    value = ctypes.c_int()
+    for expected in (1, 2, 3):
+        _sem_post(scratch)
+        _sem_getvalue(scratch, value)
+        if scratch[0] != expected or value.value != expected:
+            return False
+    return True
+
+
+VALUE_WORD_IS_COUNT = _value_word_is_count()
 
 
 class InFileSemaphore:
@@ -68,14 +92,6 @@ class InFileSemaphore:
     def post(self) -> None:
         """``sem_post``."""
         _sem_post(self.address)
-
-    def post_capped(self, cap: int) -> bool:
-        """Post only while the value is below ``cap``; return whether it posted."""
-        _sem_getvalue(self.address, self._value)
-        if self._value.value < cap:
-            _sem_post(self.address)
-            return True
-        return False
 
     def value(self) -> int:
         """``sem_getvalue``."""
@@ -105,3 +121,41 @@ class InFileSemaphore:
                 return False
             if err != errno.EINTR:
                 raise OSError(err, f"sem_timedwait failed: {os.strerror(err)}")
+
+
+class SemaphoreArray:
+    """The ``count`` consecutive in-file semaphores of a stream, as the writer posts them.
+
+    ``buffer`` is a writable buffer over the semaphore section (``count`` x 32 bytes) whose
+    first byte is at ``address``; it must stay mapped while this object is used.
+    """
+
+    __slots__ = ("sems", "_words", "_posts")
+
+    def __init__(self, buffer, address: int, count: int):
+        self.sems = [InFileSemaphore(address + SEM_T_SIZE * i) for i in range(count)]
+        self._words = (memoryview(buffer).cast("I")
+                       if VALUE_WORD_IS_COUNT and count else None)
+        self._posts = [(i, SEM_T_SIZE // 4 * i, sem.address) for i, sem in enumerate(self.sems)]
+
+    def post_below(self, cap: int, poster_pids, pid: int) -> None:
+        """Post every semaphore whose value is below ``cap``, as ImageStreamIO's sempost(-1).
+
+        Each one posted gets ``pid`` in ``poster_pids`` (the stream's semWritePID) first. The
+        counts are read from memory rather than by a call per semaphore, so an unclaimed one
+        sitting at the cap costs ~0.1 us; a post costs one libc call (plus a futex wake when a
+        reader is waiting on it).
+        """
+        words = self._words
+        for i, word, address in self._posts:
+            if (words[word] if words is not None else self.sems[i].value()) < cap:
+                poster_pids[i] = pid
+                _sem_post(address)
+
+    def release(self) -> None:
+        """Drop the view of the mapping (before it is unmapped)."""
+        if self._words is not None:
+            self._words.release()
+            self._words = None
+        self.sems = []
+        self._posts = []

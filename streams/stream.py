@@ -21,12 +21,35 @@ import numpy as np
 
 from . import layout
 from .errors import NoFreeSemaphoreError, StreamChangedError, StreamError, StreamFormatError
-from .semaphore import InFileSemaphore
+from .semaphore import InFileSemaphore, SemaphoreArray
 
 DEFAULT_MODE = 0o660
 RELINK_POLL_S = 0.2     # longest single semaphore wait before the reader checks for a new writer
 _NS = 1_000_000_000
 _HEAD_SPINS = 20000     # reads of a header held mid-write before giving up and waiting instead
+
+# Indices of the header fields the hot paths touch, in views of the mapping cast to bytes ('B'),
+# 32-bit ('I') and 64-bit ('Q' counters, 'q' timespecs) words: set once, no ctypes object per call.
+_H = layout.Header
+_WRITE = _H.write.offset
+_CBINDEX = _H.CBindex.offset // 4
+_CNT0, _CNT1, _CBCYCLE = (_H.cnt0.offset // 8, _H.cnt1.offset // 8, _H.CBcycle.offset // 8)
+_ATIME, _WRITETIME = _H.atime.offset // 8, _H.writetime.offset // 8
+_MD_WORDS = layout.CBFRAMEMD_SIZE // 8          # per ring slot: cnt0, cnt1, atime, writetime
+_MD_CNT0, _MD_CNT1 = layout.CBFrameMD.cnt0.offset // 8, layout.CBFrameMD.cnt1.offset // 8
+_MD_ATIME, _MD_WRITETIME = layout.CBFrameMD.atime.offset // 8, layout.CBFrameMD.writetime.offset // 8
+assert all(getattr(_H, f).offset % 8 == 0 for f in ("cnt0", "cnt1", "CBcycle", "atime", "writetime"))
+assert _H.CBindex.offset % 4 == 0
+
+_pid = os.getpid()      # this process's PID for semWritePID, refreshed in a forked child
+
+
+def _refresh_pid() -> None:
+    global _pid
+    _pid = os.getpid()
+
+
+os.register_at_fork(after_in_child=_refresh_pid)
 
 _claimed_slots: set[tuple[int, int, int]] = set()   # (st_dev, inode, slot) held in this process
 _claim_lock = threading.Lock()
@@ -69,10 +92,6 @@ def pid_alive(pid: int) -> bool:
 
 def _now_ns() -> int:
     return time.clock_gettime_ns(time.CLOCK_REALTIME)
-
-
-def _ts_ns(ts: layout.Timespec) -> int:
-    return ts.tv_sec * _NS + ts.tv_nsec
 
 
 def _set_ts(ts: layout.Timespec, ns: int) -> None:
@@ -242,20 +261,35 @@ class Stream:
         self._data = np.ndarray(self.shape, self.dtype, buffer=mm, offset=sec.data)
         self._cb_data = (np.ndarray((self.ring,) + self.shape, self.dtype, buffer=mm,
                                     offset=sec.cb_data) if self.ring else None)
-        self._cb_md = ((layout.CBFrameMD * self.ring).from_buffer(mm, sec.cb_metadata)
-                       if self.ring else ())
+        self._cb_slots = list(self._cb_data) if self.ring else []   # one view per ring slot
         self._read_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_read_pid)
         self._write_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_write_pid)
         self.keywords = Keywords((layout.Keyword * h.NBkw).from_buffer(mm, sec.keywords),
                                  self.name)
+        self._views = views = [memoryview(mm)]
+
+        def view(offset: int, nbytes: int, fmt: str):
+            if nbytes == 0:
+                return None
+            views.append(views[0][offset:offset + nbytes].cast(fmt))
+            return views[-1]
+
+        self._hB = view(0, layout.HEADER_SIZE, "B")
+        self._hI = view(0, layout.HEADER_SIZE, "I")
+        self._hQ = view(0, layout.HEADER_SIZE, "Q")
+        self._hq = view(0, layout.HEADER_SIZE, "q")
+        self._mdQ = view(sec.cb_metadata, layout.CBFRAMEMD_SIZE * self.ring, "Q")
+        self._mdq = view(sec.cb_metadata, layout.CBFRAMEMD_SIZE * self.ring, "q")
+        self._wpid = view(sec.sem_write_pid, 4 * h.sem, "i")
         if version == layout.VERSION:
             self._base = ctypes.c_char.from_buffer(mm)
-            base = ctypes.addressof(self._base)
-            self._sems = [InFileSemaphore(base + sec.semaphores + layout.SEM_T_SIZE * i)
-                          for i in range(h.sem)]
+            sem_bytes = layout.SEM_T_SIZE * h.sem
+            self._sem_array = SemaphoreArray(views[0][sec.semaphores:sec.semaphores + sem_bytes],
+                                             ctypes.addressof(self._base) + sec.semaphores, h.sem)
+            self._sems = self._sem_array.sems
         else:
             from .legacy import open_named_semaphores
-            self._base = None
+            self._base = self._sem_array = None
             self._sems = open_named_semaphores(os.path.dirname(path), self.name, h.sem)
 
     # ---------------------------------------------------------------- making and opening
@@ -338,10 +372,18 @@ class Stream:
         """Unmap the stream (the file stays)."""
         if self._mm is None:
             return
-        self._hdr = self._data = self._cb_data = self._cb_md = self._base = None
+        self._hdr = self._data = self._cb_data = self._base = None
+        self._cb_slots = []
         self._read_pid = self._write_pid = None
         self.keywords = None
         self._sems = []
+        if self._sem_array is not None:
+            self._sem_array.release()
+            self._sem_array = None
+        self._hB = self._hI = self._hQ = self._hq = self._mdQ = self._mdq = self._wpid = None
+        for v in reversed(self._views):
+            v.release()
+        self._views = []
         try:
             self._mm.close()
         except BufferError:  # a view still exported elsewhere; the GC unmaps later
@@ -389,7 +431,10 @@ class Stream:
 
     # ---------------------------------------------------------------- writing
     def write(self, frame, atime=None, cnt0: int | None = None) -> int:
-        """Copy ``frame`` in, stamp it, bump cnt0 and post every semaphore; return the new cnt0.
+        """Copy ``frame`` in, stamp it, bump cnt0, post the semaphores; return the new cnt0.
+
+        Every semaphore whose value is below 10 is posted and gets this PID in semWritePID
+        (ImageStreamIO's rule), so C readers waiting on a fixed index are woken too.
 
         Parameters
         ----------
@@ -398,48 +443,53 @@ class Stream:
         cnt0 : set the frame counter to this value (must exceed the current one) instead of
             adding 1, e.g. to carry a camera's hardware frame number.
         """
-        if self.version != layout.VERSION:
+        if self._sem_array is None:
             raise StreamError(f"stream '{self.name}' is a legacy {self.version} stream: "
                               "read-only support")
-        arr = np.asarray(frame)
+        arr = frame if type(frame) is np.ndarray else np.asarray(frame)
         if arr.shape != self.shape or arr.dtype != self.dtype:
             raise ValueError(f"stream '{self.name}' expects shape {self.shape} dtype "
                              f"{self.dtype}; got shape {arr.shape} dtype {arr.dtype}")
-        h = self._hdr
+        hB, hI, hQ, hq = self._hB, self._hI, self._hQ, self._hq
+        old_cnt0 = hQ[_CNT0]
         if cnt0 is None:
-            new_cnt0 = h.cnt0 + 1
+            new_cnt0 = old_cnt0 + 1
         else:
             new_cnt0 = int(cnt0)
-            if new_cnt0 <= h.cnt0:
-                raise ValueError(f"stream '{self.name}': cnt0 must increase, it is {h.cnt0} "
-                                 f"and {new_cnt0} was given")
-        atime_ns = _now_ns() if atime is None else _time_to_ns(atime)
-        h.write = 1
+            if not old_cnt0 < new_cnt0 < 2**64:
+                raise ValueError(f"stream '{self.name}': cnt0 must increase, it is {old_cnt0} "
+                                 f"and {new_cnt0} was given (at most 2**64 - 1)")
+        a_sec, a_nsec = divmod(_now_ns() if atime is None else _time_to_ns(atime), _NS)
+        ring = self.ring
+        hB[_WRITE] = 1
         self._data[...] = arr
-        if self.ring:
-            index = h.CBindex + 1
-            cycle = h.CBcycle
-            if index >= self.ring:
+        if ring:
+            index = hI[_CBINDEX] + 1
+            cycle = hQ[_CBCYCLE]
+            if index >= ring:
                 index = 0
                 cycle += 1
-            self._cb_data[index] = arr
-            md = self._cb_md[index]
-            md.cnt0 = new_cnt0
-            md.cnt1 = h.cnt1
-            _set_ts(md.atime, atime_ns)
-        writetime_ns = _now_ns()
-        if self.ring:
-            _set_ts(md.writetime, writetime_ns)
-        _set_ts(h.writetime, writetime_ns)
-        _set_ts(h.atime, atime_ns)
-        if self.ring:
-            h.CBcycle = cycle
-            h.CBindex = index
-        h.cnt0 = new_cnt0
-        h.write = 0
-        self._write_pid[:] = os.getpid()
-        for sem in self._sems:
-            sem.post_capped(layout.SEMAPHORE_MAXVAL)
+            self._cb_slots[index][...] = arr
+            w = index * _MD_WORDS
+            mdq = self._mdq
+            self._mdQ[w + _MD_CNT0] = new_cnt0
+            self._mdQ[w + _MD_CNT1] = hQ[_CNT1]
+            mdq[w + _MD_ATIME] = a_sec
+            mdq[w + _MD_ATIME + 1] = a_nsec
+        w_sec, w_nsec = divmod(_now_ns(), _NS)
+        if ring:
+            mdq[w + _MD_WRITETIME] = w_sec
+            mdq[w + _MD_WRITETIME + 1] = w_nsec
+        hq[_WRITETIME] = w_sec
+        hq[_WRITETIME + 1] = w_nsec
+        hq[_ATIME] = a_sec
+        hq[_ATIME + 1] = a_nsec
+        if ring:
+            hQ[_CBCYCLE] = cycle
+            hI[_CBINDEX] = index
+        hQ[_CNT0] = new_cnt0
+        hB[_WRITE] = 0
+        self._sem_array.post_below(layout.SEMAPHORE_MAXVAL, self._wpid, _pid)
         return new_cnt0
 
     # ---------------------------------------------------------------- reading helpers
@@ -457,28 +507,32 @@ class Stream:
         return out, got
 
     def _head(self):
-        """Consistent (ring position, cnt0) of the newest frame, or None while mid-write."""
-        h = self._hdr
-        ring = self.ring
+        """Consistent (ring position, cnt0) of the newest frame, or None while mid-write.
+
+        A seqlock read: write flag clear, cnt0, the ring index, then the write flag and cnt0
+        again in that order (a flag cleared by the next frame's end shows as a new cnt0).
+        """
+        hB, hI, hQ = self._hB, self._hI, self._hQ
         for _ in range(_HEAD_SPINS):
-            if h.write:
+            if hB[_WRITE]:
                 continue
-            cnt_before = h.cnt0
-            cycle = h.CBcycle
-            index = h.CBindex
-            if h.cnt0 == cnt_before and not h.write:
-                return cycle * ring + index, cnt_before
+            cnt = hQ[_CNT0]
+            cycle = hQ[_CBCYCLE]
+            index = hI[_CBINDEX]
+            if not hB[_WRITE] and hQ[_CNT0] == cnt:
+                return cycle * self.ring + index, cnt
         return None
 
     def _copy_slot(self, position: int, out: np.ndarray) -> FrameInfo | None:
         """Copy ring position ``position``; None when the writer touched the slot meanwhile."""
         slot = position % self.ring
-        md = self._cb_md[slot]
-        cnt_before = md.cnt0
-        np.copyto(out, self._cb_data[slot])
-        atime_ns = _ts_ns(md.atime)
-        writetime_ns = _ts_ns(md.writetime)
-        cnt_after = md.cnt0
+        w = slot * _MD_WORDS
+        mdQ, mdq = self._mdQ, self._mdq
+        cnt_before = mdQ[w + _MD_CNT0]
+        out[...] = self._cb_slots[slot]
+        atime_ns = mdq[w + _MD_ATIME] * _NS + mdq[w + _MD_ATIME + 1]
+        writetime_ns = mdq[w + _MD_WRITETIME] * _NS + mdq[w + _MD_WRITETIME + 1]
+        cnt_after = mdQ[w + _MD_CNT0]
         head = self._head()
         if head is None or cnt_after != cnt_before or head[0] >= position + self.ring:
             return None
@@ -488,16 +542,16 @@ class Stream:
 
     def _copy_current(self, out: np.ndarray, deadline: float) -> FrameInfo | None:
         """Copy the main data buffer, retrying torn copies until ``deadline`` (monotonic s)."""
-        h = self._hdr
+        hB, hQ, hq = self._hB, self._hQ, self._hq
         while True:
             for _ in range(1000):
-                if h.write:
+                if hB[_WRITE]:
                     continue
-                cnt_before = h.cnt0
-                np.copyto(out, self._data)
-                atime_ns = _ts_ns(h.atime)
-                writetime_ns = _ts_ns(h.writetime)
-                if not h.write and h.cnt0 == cnt_before:
+                cnt_before = hQ[_CNT0]
+                out[...] = self._data
+                atime_ns = hq[_ATIME] * _NS + hq[_ATIME + 1]
+                writetime_ns = hq[_WRITETIME] * _NS + hq[_WRITETIME + 1]
+                if not hB[_WRITE] and hQ[_CNT0] == cnt_before:
                     return FrameInfo(cnt_before, atime_ns, writetime_ns)
             if time.monotonic() > deadline:
                 return None
@@ -591,6 +645,8 @@ class Reader:
         self._pending_lost = 0
         self._relinked = False
         self._slot = None
+        self._checked_out = None   # the last caller buffer found to fit (checked once)
+        self._seen_cnt0 = -1       # cnt0 seen by the last attempt to read (spin polls for change)
         self._claim_slot()
         self._start_at_current()
 
@@ -673,38 +729,56 @@ class Reader:
         wait when no frame came within ``timeout`` seconds, StreamChangedError when the stream
         was re-created with another shape or dtype.
         """
-        out = _output_buffer(self._stream, out)
+        if out is None:
+            out = np.empty(self.shape, self.dtype)
+        elif out is not self._checked_out:   # validated once per caller buffer
+            self._checked_out = _output_buffer(self._stream, out)
+        info = self._try_read(out)
+        if info is None:
+            info = self._wait_and_read(out, timeout, spin)
+        if self._pending_lost or self._relinked:
+            info.lost = self._pending_lost
+            info.relinked = self._relinked
+            self._pending_lost = 0
+            self._relinked = False
+        return out, info
+
+    def _wait_and_read(self, out: np.ndarray, timeout: float, spin: float) -> FrameInfo:
+        """Poll for ``spin`` s, then sleep on the semaphore until a frame or ``timeout``."""
         now = time.monotonic()
         deadline = now + timeout
         spin_until = now + min(spin, timeout)
-        while True:
-            info = self._try_read(out)
-            while info is None and time.monotonic() < spin_until:
+        counter = self._stream._hQ
+        while time.monotonic() < spin_until:
+            if counter[_CNT0] != self._seen_cnt0:
                 info = self._try_read(out)
-            if info is not None:
-                info.lost = self._pending_lost
-                info.relinked = self._relinked
-                self._pending_lost = 0
-                self._relinked = False
-                return out, info
+                if info is not None:
+                    return info
+        while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                if self._relink_if_recreated():
-                    continue
-                raise TimeoutError(f"stream '{self.name}' ({self._path}): no new frame within "
-                                   f"{timeout:.3f} s{self._missing_note()}")
-            if not self._sem.wait(min(remaining, RELINK_POLL_S)):
+                if not self._relink_if_recreated():
+                    raise TimeoutError(f"stream '{self.name}' ({self._path}): no new frame "
+                                       f"within {timeout:.3f} s{self._missing_note()}")
+            elif not self._sem.wait(min(remaining, RELINK_POLL_S)):
                 self._relink_if_recreated()
+            info = self._try_read(out)
+            if info is not None:
+                return info
 
     def latest(self, out: np.ndarray | None = None):
         """The newest frame and its FrameInfo, without waiting (the read position is kept)."""
         return self._stream.latest(out)
 
     def _try_read(self, out: np.ndarray) -> FrameInfo | None:
+        """The next frame if the writer has made it, else None (records the cnt0 seen)."""
         s = self._stream
         if not s.ring:
             info = s._copy_current(out, time.monotonic())
-            if info is None or info.cnt0 == self._last_cnt0:
+            if info is None:
+                return None
+            self._seen_cnt0 = info.cnt0
+            if info.cnt0 == self._last_cnt0:
                 return None
             if info.cnt0 > self._last_cnt0 + 1:
                 self._note_lost(info.cnt0 - self._last_cnt0 - 1)
@@ -712,7 +786,10 @@ class Reader:
             return info
         while True:
             head = s._head()
-            if head is None or head[0] < self._next:
+            if head is None:
+                return None
+            self._seen_cnt0 = head[1]
+            if head[0] < self._next:
                 return None
             if head[0] - self._next >= s.ring:
                 oldest = head[0] - s.ring + 1 + self._skip_margin
