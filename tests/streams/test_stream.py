@@ -5,8 +5,8 @@ import time
 import numpy as np
 import pytest
 
-from streams import (NoFreeSemaphoreError, Stream, StreamChangedError, StreamError, shm_dir,
-                     stream_path)
+from streams import (NoFreeSemaphoreError, Stream, StreamChangedError, StreamError, semaphore,
+                     shm_dir, stream_path)
 
 
 def frame(shape, value, dtype="float32"):
@@ -82,6 +82,9 @@ def test_explicit_cnt0_is_carried(shm):
     assert r.lost == 0                            # loss comes from ring positions, not cnt0
     with pytest.raises(ValueError, match="must increase.*1005.*1005"):
         s.write(frame((2, 2), 0), cnt0=1005)
+    with pytest.raises(ValueError, match=r"at most 2\*\*64 - 1"):
+        s.write(frame((2, 2), 0), cnt0=2**64)
+    assert s.cnt0 == 1005
     r.close()
     s.close()
 
@@ -204,5 +207,31 @@ def test_timeout_waits_as_long_as_asked(shm):
     with pytest.raises(TimeoutError, match="slow.*0.500 s"):
         r.read(timeout=0.5)
     assert 0.45 < time.monotonic() - t0 < 5.0
+    r.close()
+    s.close()
+
+
+@pytest.mark.parametrize("value_word", [True, False], ids=["count-from-memory", "sem_getvalue"])
+def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, value_word):
+    """ImageStreamIO's rule: each write posts every semaphore whose value is below 10 and puts
+    the writer's PID in its semWritePID; one at the cap is not posted. A C reader waiting on a
+    fixed index it never claimed is woken too."""
+    monkeypatch.setattr(semaphore, "VALUE_WORD_IS_COUNT",
+                        value_word and semaphore.VALUE_WORD_IS_COUNT)
+    s = Stream.create("posts", shape=(2,), semaphores=3)
+    r = s.reader()
+    zeros = np.zeros(2, np.float32)
+    for k in range(1, 13):
+        s.write(zeros)
+        assert s.semaphore_values() == [min(k, 10)] * 3          # sem_getvalue's view
+    assert s.writer_pids() == [os.getpid()] * 3
+    s._write_pid[2] = 4242                                    # as if another writer posted it
+    s.write(zeros)
+    assert s.writer_pids()[2] == 4242 and s.semaphore_values() == [10] * 3
+    fixed = s._sems[2]                                        # a C tool on index 2, unclaimed
+    assert fixed.flush() == 10
+    s.write(zeros)
+    assert fixed.wait(0.5) and s.writer_pids()[2] == os.getpid()
+    assert s.semaphore_values() == [10, 10, 0]
     r.close()
     s.close()
