@@ -123,7 +123,8 @@ class Worker(Service):
         self._await_dm_cnt = 0          # combined-DM cnt0 holding it, until the camera uses it
         self._settle_left = 0
         self._batch_dm = None           # camera DMCNT at the batch start
-        self._first_residual = None
+        self._first_residual = None     # ((frames, method, planet), residual rms) to compare to
+        self._solve_settings = None     # (frames, method, planet) of the solve in flight
         self._trips_seen = None
         self.last_estimate = np.zeros(self.model.pupil.shape)
         self.last_coefficients = np.zeros(len(self.basis))
@@ -175,9 +176,7 @@ class Worker(Service):
             self.integrator.leak = value
         elif key in ("tc", "model"):
             self.integrator.batch_frames = int(self.settings["tc"])
-            if self._solve is None:
-                self.accumulator = self._new_accumulator()
-                self._start_batch()
+            self._start_batch()      # the accumulator is rebuilt as the next batch starts
         self.log.notice(f"setting {key} = {value}")
 
     def control_loop(self, state: str) -> None:
@@ -226,6 +225,13 @@ class Worker(Service):
     def _start_batch(self) -> None:
         self.accumulator.reset()
         self._batch_dm = None
+
+    def _accumulator_for_settings(self) -> None:
+        """Rebuild the (empty) accumulator when T_c or the model changed since it was made."""
+        a = self.accumulator
+        if a.max_frames != int(self.settings["tc"]) or (
+                (a.planet is None) != (self.settings["model"] == "RTFA")):
+            self.accumulator = self._new_accumulator()
 
     # ------------------------------------------------------------------ connecting
     def connect(self) -> bool:
@@ -383,6 +389,8 @@ class Worker(Service):
                               "restarting the batch")
                 self._start_batch()
                 self._batch_dm = stamp[0]
+        if self.accumulator.frames == 0:
+            self._accumulator_for_settings()
         started = time.perf_counter()
         taken = self.accumulator.add(self._wfs, self._cam)
         self.accumulate_time.add(time.perf_counter() - started)
@@ -392,6 +400,8 @@ class Worker(Service):
             return
         if self.accumulator.frames >= self.settings["tc"]:
             snapshot = self.accumulator.snapshot()
+            self._solve_settings = (snapshot.frames, self.settings["method"],
+                                    self.accumulator.planet)
             self.accumulator.reset()
             self._solve_started = time.monotonic()
             self._solve = self._executor.submit(snapshot.solve, self.settings["method"])
@@ -443,13 +453,14 @@ class Worker(Service):
             self.open_loop(f"estimate diverged: rms {estimate_rms:.3g} rad > "
                            f"worker.estimate_rms_limit {w.estimate_rms_limit}")
             return
-        if self._first_residual is None:
-            self._first_residual = result.residual_rms
+        if self._first_residual is None or self._first_residual[0] != self._solve_settings:
+            # residuals compare only between solves of one T_c, method and model
+            self._first_residual = (self._solve_settings, result.residual_rms)
         elif w.residual_growth_limit and result.residual_rms > (
-                w.residual_growth_limit * self._first_residual):
+                w.residual_growth_limit * self._first_residual[1]):
             self.open_loop(f"estimate diverged: residual rms {result.residual_rms:.3g} > "
                            f"{w.residual_growth_limit} x the first batch's "
-                           f"{self._first_residual:.3g}")
+                           f"{self._first_residual[1]:.3g}")
             return
         try:
             command = self.integrator.update(result)

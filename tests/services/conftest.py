@@ -14,6 +14,12 @@ FAST = ["ao.control_radius=13.14", "ao.close_at_frame=0", "algorithm.batch_frame
         "worker.close_loop_at_frame=20"]
 
 
+@pytest.fixture
+def fast():
+    """The fast-bench --set overrides."""
+    return list(FAST)
+
+
 class Deployment:
     """Private stream/run/state directories and the --set overrides naming them."""
 

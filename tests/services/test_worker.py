@@ -1,0 +1,251 @@
+"""rtfa-worker behaviour on real shared memory: the four services stepped in one process.
+
+Every part is the real one (sim-wfs, sim-camera, dm-sink, worker classes on real streams in a
+private MILK_SHM_DIR); stepping them in turn makes each frame's path deterministic and fast.
+"""
+import numpy as np
+import pytest
+
+from services.base import State
+from services.config import load
+from services.dm_sink import DMSink
+from services.report import TruthNCPA
+from services.sim_camera import SimCamera
+from services.sim_wfs import SimWFS
+from services.worker import Worker
+from streams import Stream
+
+
+class InProcessBench:
+    """dm-sink, sim-wfs (free-running), sim-camera and the worker, one frame at a time."""
+
+    def __init__(self, tmp_path, monkeypatch, fast, *overrides):
+        monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+        (tmp_path / "run").mkdir()              # (made by the PID lock in a service process)
+        self.config = load(overrides=[f'run.run_dir="{tmp_path / "run"}"',
+                                      f'run.state_dir="{tmp_path / "state"}"', *fast,
+                                      "sim_wfs.rate_hz=0", "sim_wfs.max_lead=0",
+                                      "worker.close_loop_at_frame=-1",
+                                      *overrides])
+        self.sink = DMSink(self.config)
+        assert self.sink.connect()
+        self.wfs = SimWFS(self.config)
+        assert self.wfs.connect()
+        self.camera = SimCamera(self.config)
+        assert self.camera.connect()
+        self.camera.on_connected()
+        self.worker = Worker(self.config)
+        assert not self.worker.connect()        # attaches its readers: the clock may start
+        self.truth = TruthNCPA(self.config)
+        self.frame(connect=True)
+
+    def frame(self, connect=False):
+        """One bench frame through the four services."""
+        self.wfs.step()
+        self.camera.step()
+        if connect:
+            assert self.worker.connect()
+            self.worker.on_connected()
+        self.worker.step()
+        self.sink.step()
+
+    def run(self, frames):
+        for _ in range(frames):
+            self.frame()
+
+    def until(self, predicate, limit=3000):
+        for _ in range(limit):
+            if predicate():
+                return
+            self.frame()
+        raise AssertionError(f"not reached in {limit} frames; counters {self.worker.counters}")
+
+    def residual_variance(self):
+        """The bench truth: residual NCPA variance (rad²) with the combined DM now."""
+        return self.truth.variance(self.truth.residual(Stream.open("dm00disp").latest()[0]))
+
+    def close(self):
+        self.worker.shutdown()
+        for service in (self.camera, self.wfs, self.sink):
+            service.shutdown()
+
+
+@pytest.fixture
+def bench_factory(tmp_path, monkeypatch, fast):
+    made = []
+
+    def make(*overrides):
+        made.append(InProcessBench(tmp_path, monkeypatch, fast, *overrides))
+        return made[-1]
+
+    yield make
+    for b in made:
+        b.close()
+
+
+def _write(stream, value, n):
+    stream.write(np.full(stream.shape, value, stream.dtype), cnt0=n)
+
+
+def test_frames_pair_by_number_never_by_arrival_order(tmp_path, monkeypatch, fast):
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    config = load(overrides=[f'run.run_dir="{tmp_path}"', f'run.state_dir="{tmp_path}"', *fast,
+                             "worker.close_loop_at_frame=-1"])
+    sink = DMSink(config)
+    sink.connect()
+    wfs = Stream.create("rtfa_wfs", (64, 64), "float32", ring=64)
+    camera = Stream.create("rtfa_camera", (64, 64), "float32", ring=64)
+    worker = Worker(config)
+    try:
+        assert not worker.connect()             # attaches its readers: no frame yet
+        _write(camera, 1, 1)
+        assert worker.connect()                 # holds camera frame 1
+        for n in range(1, 11):                  # the WFS lacks frame 4 ...
+            if n != 4:
+                _write(wfs, n, n)
+        for n in range(2, 11):                  # ... the camera lacks frame 7
+            if n != 7:
+                _write(camera, n, n)
+        pairs = []
+        for _ in range(9):
+            before = worker.counters["paired"]
+            worker.step()
+            if worker.counters["paired"] > before:
+                pairs.append((worker._cam[0, 0], worker._wfs[0, 0]))
+        assert worker.counters["paired"] == 8
+        assert worker.counters["unpaired"] == 2       # camera 4 and WFS 7 found no partner
+        assert [c for c, w in pairs] == [1, 2, 3, 5, 6, 8, 9, 10]
+        assert all(c == w for c, w in pairs)          # each camera frame with its own WFS frame
+        assert worker.counters["dropped"] == 0
+    finally:
+        worker.shutdown()
+        sink.shutdown()
+
+
+def test_closed_loop_reduces_the_bench_ncpa(bench_factory):
+    bench = bench_factory()
+    initial = bench.residual_variance()
+    bench.worker.control_loop("close")
+    bench.until(lambda: bench.worker.counters["updates"] >= 5)
+    assert bench.worker.state == State.OPERATING
+    assert bench.residual_variance() < initial / 100
+
+
+def test_actuator_dm_with_gaussian_influence_functions_closes_the_loop(bench_factory):
+    bench = bench_factory('dm.model="actuators"', "dm.n_actuators=32")
+    channel = Stream.open("dm00disp04")
+    assert channel.shape == (32, 32) and Stream.open("dm00disp").shape == (32, 32)
+    initial = bench.residual_variance()
+    bench.worker.control_loop("close")
+    bench.until(lambda: bench.worker.counters["updates"] >= 5)
+    command = channel.latest()[0]
+    assert np.isfinite(command).all() and np.abs(command).max() > 0
+    # 32 actuators across the pupil cannot fit Z38-Z50 and 3.5 cycles/D exactly: the residual is
+    # the DM's fitting error, still a large reduction of the bench's NCPA
+    assert bench.residual_variance() < initial / 10
+
+
+def test_settings_change_while_running(bench_factory):
+    bench = bench_factory()
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker.counters["updates"] >= 1 and worker._solve is None)
+    worker.control_set("tc", 200)                 # more frames than the accumulator holds
+    worker.control_set("method", "joint")
+    worker.control_set("model", "FA")
+    solves = worker.counters["solves"]
+    bench.until(lambda: worker.counters["solves"] >= solves + 2 and worker._solve is None)
+    assert worker._solve_settings == (200, "joint", (0.0, 3.5))
+    assert worker.last_method == "joint" and worker.integrator.batch_frames == 200
+    # a new method's residuals are not compared with the old one's: no false divergence
+    assert worker.loop_closed and worker.counters["opened"] == 0
+    worker.control_set("tc", 40)
+    worker.control_set("model", "RTFA")
+    solves = worker.counters["solves"]
+    bench.until(lambda: worker.counters["solves"] >= solves + 1 and worker._solve is None)
+    assert worker._solve_settings == (40, "joint", None)
+    # gain 0 and leak 0: an update no longer moves the DM
+    worker.control_set("gain", 0.0)
+    held = Stream.open("dm00disp04").latest()[0].copy()
+    updates = worker.counters["updates"]
+    bench.until(lambda: worker.counters["updates"] >= updates + 1)
+    np.testing.assert_array_equal(Stream.open("dm00disp04").latest()[0], held)
+    with pytest.raises(ValueError, match="set gain"):
+        worker.control_set("gain", 5.0)
+    with pytest.raises(ValueError, match="set method"):
+        worker.control_set("method", "XX")
+    assert worker.settings["gain"] == 0.0 and worker.settings["method"] == "joint"
+
+
+def test_a_solve_never_stalls_frame_intake(bench_factory):
+    bench = bench_factory()
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker._solve is not None)
+    read = worker.counters["frames"]
+    bench.until(lambda: worker._solve is None)          # the solve ran in the background ...
+    assert worker.counters["frames"] > read             # ... while frames kept being read
+    assert worker.counters["discarded"] > 0             # (taken while it ran, never queued)
+    assert worker.counters["dropped"] == 0
+
+
+def test_sustained_dm_saturation_opens_the_loop(bench_factory, capsys):
+    bench = bench_factory("dm_sink.saturation_frames=3", "dm_sink.saturation_fraction=0.5")
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker.counters["updates"] >= 1)
+    other = Stream.open("dm00disp05")
+    for _ in range(3):                                   # another loop drives the DM to its limit
+        other.write(np.full(other.shape, 10 * bench.config.dm.stroke_limit, np.float32))
+        bench.frame()
+    bench.run(2)
+    assert bench.sink.trips == 1
+    assert not worker.loop_closed and worker.counters["opened"] == 1
+    assert worker.state == State.READY
+    assert "loop OPENED: the dm-sink reports sustained saturation" in capsys.readouterr().err
+
+
+def test_an_estimate_over_the_rms_limit_opens_the_loop(bench_factory, capsys):
+    bench = bench_factory("worker.estimate_rms_limit=0.01")   # the first estimate is ~0.08 rad
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker.counters["solves"] >= 1)
+    bench.run(1)
+    assert not worker.loop_closed and worker.counters["updates"] == 0
+    assert np.all(Stream.open("dm00disp04").latest()[0] == 0)      # nothing was applied
+    assert "loop OPENED: estimate diverged: rms" in capsys.readouterr().err
+
+
+def test_a_growing_residual_opens_the_loop(bench_factory, capsys):
+    # T_c = 150 > the 120 unknowns: a least-squares fit whose residual measures the model error
+    bench = bench_factory("worker.residual_growth_limit=3", "algorithm.batch_frames=150")
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker.counters["updates"] >= 1 and worker._solve is None)
+    first = worker._first_residual[1]
+    # a large aberration outside the search basis appears (a bump on another DM channel, 2 rad
+    # peak): the model no longer explains the frames and the residual grows
+    other = Stream.open("dm00disp06")
+    y, x = np.indices(other.shape) - 32
+    bump = 2.0 / (2 * np.pi / bench.config.optics.wavelength) * np.exp(-(x**2 + y**2) / 8)
+    other.write(bump.astype(np.float32))
+    bench.until(lambda: not worker.loop_closed, 1000)
+    assert worker.last_residual is None or worker.last_residual <= 3 * first
+    assert "loop OPENED: estimate diverged: residual rms" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("policy", ["hold", "zero"])
+def test_dm_channel_exit_policy(bench_factory, policy):
+    bench = bench_factory(f'worker.exit_policy="{policy}"')
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker.counters["updates"] >= 1)
+    command = Stream.open("dm00disp04").latest()[0].copy()
+    assert np.abs(command).max() > 0
+    worker.shutdown()
+    after = Stream.open("dm00disp04").latest()[0]
+    if policy == "hold":
+        np.testing.assert_array_equal(after, command)
+    else:
+        assert np.all(after == 0)
+    worker.channel = None           # already shut down: the fixture's close must not redo it
