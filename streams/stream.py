@@ -523,22 +523,28 @@ class Stream:
                 return cycle * self.ring + index, cnt
         return None
 
-    def _copy_slot(self, position: int, out: np.ndarray) -> FrameInfo | None:
-        """Copy ring position ``position``; None when the writer touched the slot meanwhile."""
+    def _copy_slot(self, position: int, out: np.ndarray, head) -> FrameInfo | None:
+        """Copy ring position ``position``; None when the writer touched the slot meanwhile.
+
+        ``head`` is the (position, cnt0) read just before. When the write flag is still clear
+        and cnt0 unchanged after the copy, nothing was written meanwhile (seqlock); otherwise
+        the copy stands only if the slot's cnt0 did not change and the ring has not come round.
+        """
         slot = position % self.ring
         w = slot * _MD_WORDS
-        mdQ, mdq = self._mdQ, self._mdq
+        mdQ, mdq, hQ = self._mdQ, self._mdq, self._hQ
         cnt_before = mdQ[w + _MD_CNT0]
         out[...] = self._cb_slots[slot]
         atime_ns = mdq[w + _MD_ATIME] * _NS + mdq[w + _MD_ATIME + 1]
         writetime_ns = mdq[w + _MD_WRITETIME] * _NS + mdq[w + _MD_WRITETIME + 1]
-        cnt_after = mdQ[w + _MD_CNT0]
-        head = self._head()
-        if head is None or cnt_after != cnt_before or head[0] >= position + self.ring:
-            return None
-        if cnt_after == 0:  # a C writer that does not fill the ring metadata
-            cnt_after = head[1] - (head[0] - position)
-        return FrameInfo(cnt_after, atime_ns, writetime_ns)
+        cnt = mdQ[w + _MD_CNT0]
+        if self._hB[_WRITE] or hQ[_CNT0] != head[1]:
+            head = self._head()
+            if head is None or cnt != cnt_before or head[0] >= position + self.ring:
+                return None
+        if cnt == 0:  # a C writer that does not fill the ring metadata
+            cnt = head[1] - (head[0] - position)
+        return FrameInfo(cnt, atime_ns, writetime_ns)
 
     def _copy_current(self, out: np.ndarray, deadline: float) -> FrameInfo | None:
         """Copy the main data buffer, retrying torn copies until ``deadline`` (monotonic s)."""
@@ -795,7 +801,7 @@ class Reader:
                 oldest = head[0] - s.ring + 1 + self._skip_margin
                 self._note_lost(oldest - self._next)
                 self._next = oldest
-            info = s._copy_slot(self._next, out)
+            info = s._copy_slot(self._next, out, head)
             if info is not None:
                 self._next += 1
                 self._skip_margin = 0
