@@ -43,14 +43,14 @@ class Snapshot:
     """An independent copy of accumulated frames, solvable in any thread.
 
     ``rows`` (P, T, U), ``y`` and ``model_intensity`` (P, T) are pixel-major views of frame-major
-    copies (a plain memory copy, no transpose, at snapshot time).
+    copies (a plain memory copy, no transpose, at snapshot time: the add thread is not held up).
     """
 
     def __init__(self, model: InstrumentModel, basis: np.ndarray, form: RegressionForm, rows, y,
                  model_intensity, weighting: bool, rejected: int, operating_point: np.ndarray):
         self.model, self.basis, self.form = model, basis, form
         self.operating_point = operating_point
-        self.rows, self.y, self.model_intensity = rows.transpose(1, 0, 2), y.T, model_intensity.T
+        self.rows, self.y, self.model_intensity = rows.transpose(2, 0, 1), y.T, model_intensity.T
         self.weighting, self.rejected = weighting, rejected
 
     @property
@@ -153,9 +153,10 @@ class Accumulator:
         self.weighting = bool(weighting)
         self.max_frames = int(max_frames)
         n_pix = model.n_pixels
-        # Frame-major storage: one frame's rows are one contiguous block (float32 / complex64:
-        # ~1e-7 relative, far below photon noise; the solvers accumulate in double precision).
-        self._rows = np.zeros((self.max_frames, n_pix, self.form.n_unknowns), self.form.dtype)
+        # Frame-major, unknown-major storage (T, U, P): one frame's rows are one contiguous block
+        # and each unknown's column a contiguous row (float32 / complex64: ~1e-7 relative, far
+        # below photon noise; the solvers accumulate in double precision).
+        self._rows = np.zeros((self.max_frames, self.form.n_unknowns, n_pix), self.form.dtype)
         self._y = np.zeros((self.max_frames, n_pix), np.float32)
         self._model_intensity = np.zeros((self.max_frames, n_pix), np.float32)
         self._scratch = self.form.allocate(n_pix)

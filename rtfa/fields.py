@@ -42,23 +42,24 @@ class FieldStack:
         rows, cols = imager.mft.shape
         n_fields = modulators.shape[0]
         self.model, self.n_fields = model, n_fields
-        weighted = model.amplitude * model.pupil * modulators  # (F, N, N)
-        # Layout (N_y, F, N_x) so both transforms are single GEMMs over the whole stack.
-        self._modulators = np.ascontiguousarray(weighted.transpose(1, 0, 2)).astype(dtype)
-        # <Q_m, g_f> = sum_r Q_m(r) weighted_f(r) exp(i phi_r(r)): one (F*M, N^2) @ (N^2,) product.
-        modes = imager.coronagraph.modes  # (M, N, N) real orthonormal
-        self._mode_weights = (modes[np.newaxis] * weighted[:, np.newaxis]).reshape(-1, n * n).astype(dtype)
+        weighted = model.amplitude * model.pupil * modulators  # (F, N_y, N_x)
+        # Pupil-transposed layout (N_x, F, N_y): the first transform (over x) is then ONE wide GEMM
+        # (S, N_x) @ (N_x, F * N_y), the orientation BLAS runs fastest for a 13-pixel region.
+        self._modulators = np.ascontiguousarray(weighted.transpose(2, 0, 1)).astype(dtype)
+        # <Q_m, g_f> = sum_r Q_m(r) weighted_f(r) exp(i phi_r(r)): one (F*M, N^2) @ (N^2,) product,
+        # the pupil flattened in the same (x, y) order as the carrier.
+        modes = imager.coronagraph.modes  # (M, N_y, N_x) real orthonormal
+        products = modes[np.newaxis] * weighted[:, np.newaxis]  # (F, M, N_y, N_x)
+        self._mode_weights = products.transpose(0, 1, 3, 2).reshape(-1, n * n).astype(dtype)
         self._mode_images = imager.mode_images.reshape(len(modes), rows * cols).astype(dtype)
-        self._rows_matrix = imager.mft.rows_matrix.astype(dtype)
-        self._cols_matrix = imager.mft.cols_matrix.astype(dtype)
+        self._rows_matrix_t = np.ascontiguousarray(imager.mft.rows_matrix.T).astype(dtype)  # (N_y, rows)
+        self._cols_matrix_t = np.ascontiguousarray(imager.mft.cols_matrix.T).astype(dtype)  # (cols, N_x)
         self._n_modes = len(modes)
-        self._real_dtype = np.finfo(dtype).dtype
-        self._phase = np.empty((n, n), self._real_dtype)
-        self._cos = np.empty((n, n), self._real_dtype)
-        self._carrier = np.empty((n, n), dtype)
+        self._phase = np.empty((n, n), np.finfo(dtype).dtype)
+        self._carrier = np.empty((n, n), dtype)  # exp(i phi_r), (x, y) order
         self._stack = np.empty((n, n_fields, n), dtype)
-        self._half = np.empty((n * n_fields, cols), dtype)
-        self._focal = np.empty((rows, n_fields * cols), dtype)
+        self._half = np.empty((cols, n_fields * n), dtype)
+        self._focal = np.empty((cols * n_fields, rows), dtype)
         self._coeffs = np.empty(n_fields * self._n_modes, dtype)
         self._leak = np.empty((n_fields, rows * cols), dtype)
         self._fields = np.empty((n_fields, rows * cols), dtype)
@@ -71,16 +72,18 @@ class FieldStack:
         rows, cols = self.model.imager.mft.shape
         n, f = self.model.n_pupil, self.n_fields
         carrier, theta = self._carrier, self._phase
-        np.copyto(theta, phase, casting="same_kind")
-        np.cos(theta, out=self._cos)
-        np.copyto(carrier.real, self._cos)
-        np.sin(theta, out=self._cos)
-        np.copyto(carrier.imag, self._cos)
+        np.copyto(theta, phase.T, casting="same_kind")
+        np.cos(theta, out=carrier.real)
+        np.sin(theta, out=carrier.imag)
         np.multiply(self._modulators, carrier[:, np.newaxis, :], out=self._stack)
-        np.matmul(self._stack.reshape(n * f, n), self._cols_matrix, out=self._half)
-        np.matmul(self._rows_matrix, self._half.reshape(n, f * cols), out=self._focal)
+        np.matmul(self._cols_matrix_t, self._stack.reshape(n, f * n), out=self._half)  # (cols, F N_y)
+        np.matmul(self._half.reshape(cols * f, n), self._rows_matrix_t, out=self._focal)  # (cols F, rows)
         np.matmul(self._mode_weights, carrier.reshape(-1), out=self._coeffs)
-        np.matmul(self._coeffs.reshape(f, self._n_modes), self._mode_images, out=self._leak)
-        np.copyto(self._fields.reshape(f, rows, cols), self._focal.reshape(rows, f, cols).transpose(1, 0, 2))
+        coeffs = self._coeffs.reshape(f, self._n_modes)
+        if self._n_modes == 1:  # order 2 (piston only): an outer product, no BLAS call
+            np.multiply(coeffs, self._mode_images, out=self._leak)
+        else:
+            np.matmul(coeffs, self._mode_images, out=self._leak)
+        np.copyto(self._fields.reshape(f, rows, cols), self._focal.reshape(cols, f, rows).transpose(1, 2, 0))
         np.subtract(self._fields, self._leak, out=self._fields)
         return self._fields

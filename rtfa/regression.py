@@ -71,6 +71,8 @@ class RegressionForm:
         self.planet_field = k + 1 if self.planet else None
         self._second_fields = np.arange(k + 1 + self.planet, k + 1 + self.planet + len(pairs))
         self._weights = np.where(pairs[:, 0] == pairs[:, 1], 1.0, 2.0).astype(np.float32)[:, None]  # 2 - d_kl
+        # Rows of fill's split buffer holding (2 - d_kl) [Re E_l | Im E_l]: l, or l + K (doubled).
+        self._weighted_right = pairs[:, 1] + k * (pairs[:, 0] != pairs[:, 1])
 
     def modulators(self, basis: np.ndarray, planet_tilt: np.ndarray | None) -> np.ndarray:
         """(F, N, N) pupil modulators for :class:`rtfa.fields.FieldStack` in the layout above."""
@@ -86,56 +88,62 @@ class RegressionForm:
         k, n_p = self.n_modes, len(self.products)
         real = np.float32
         return {
-            "split": np.empty((k, 2 * n_pixels), real),  # [Re E_k | Im E_k] along pixels
+            "split": np.empty((2 * k, 2 * n_pixels), real),  # [Re E_k | Im E_k], then twice that
             "left": np.empty((n_p, 2 * n_pixels), real),
             "right": np.empty((n_p, 2 * n_pixels), real),
-            "cross": np.empty((n_pixels, k), np.complex64),
+            "probe": np.empty(n_pixels, np.complex64),
+            "cross": np.empty((k, n_pixels), np.complex64),
             "second": np.empty((n_p, n_pixels), np.complex64),
         }
 
     def fill(self, fields: np.ndarray, out: np.ndarray, scratch: dict) -> None:
-        """Write one frame's rows h (n_pixels, n_unknowns) into ``out`` from fields (F, n_pixels)."""
+        """Write one frame's rows h, unknown-major (n_unknowns, n_pixels), into ``out`` from the
+        fields (F, n_pixels): every block is a run of whole contiguous rows, no transposes."""
         k = self.n_modes
         e0, modes = fields[0], fields[1 : k + 1]
-        cross = scratch["cross"]
-        # i conj(E_0) E_k; in the complex form this is conj(b_k) and its conjugate is b_k.
-        np.multiply(modes.T, np.conj(e0)[:, np.newaxis], out=cross)
-        cross *= 1j
         if self.planet:
             planet = fields[self.planet_field]
-            np.multiply(planet.real, planet.real, out=out[:, self.planet_column], casting="same_kind")
-            out[:, self.planet_column] += planet.imag * planet.imag
+            row = out[self.planet_column]
+            np.multiply(planet.real, planet.real, out=row, casting="same_kind")
+            row += planet.imag * planet.imag
         lin = slice(self.linear_columns[0], self.linear_columns[-1] + 1)
+        cross, probe = scratch["cross"], scratch["probe"]
         if self.form == "phase":
-            np.multiply(cross.real, 2.0, out=out[:, lin], casting="same_kind")
+            # 2 Re(i conj(E_0) E_k) = Re((2i conj(E_0)) E_k)
+            np.multiply(np.conj(e0, out=probe), 2j, out=probe)
+            np.multiply(modes, probe, out=cross)
+            np.copyto(out[lin], cross.real)
         else:
-            out[:, lin] = cross
-            np.conjugate(cross, out=out[:, lin.stop : lin.stop + k])
+            # i conj(E_0) E_k is conj(b_k); its conjugate b_k multiplies a*.
+            np.multiply(np.conj(e0, out=probe), 1j, out=probe)
+            np.multiply(modes, probe, out=out[lin])
+            np.conjugate(out[lin], out=out[lin.stop : lin.stop + k])
         if not self.quadratic:
             return
         quad = slice(lin.stop + (k if self.form == "complex" else 0), self.n_unknowns)
         if self.form == "complex":
-            # C_kl = conj(E_k) E_l for all (k, l), row-major.
-            np.multiply(np.conj(modes.T)[:, :, np.newaxis], modes.T[:, np.newaxis, :],
-                        out=out[:, quad].reshape(-1, k, k))
+            # C_kl = conj(E_k) E_l for all (k, l), row-major over (k, l).
+            np.multiply(np.conj(modes)[:, np.newaxis, :], modes[np.newaxis, :, :], out=out[quad].reshape(k, k, -1))
             return
-        # Re(conj(E_k) E_l) = Re E_k Re E_l + Im E_k Im E_l, for the (k <= l) pairs only, with
-        # long contiguous rows: gather the pairs' rows of [Re | Im], multiply, fold the halves.
+        # (2 - d_kl) Re(conj(E_k) E_l) = (2 - d_kl) (Re E_k Re E_l + Im E_k Im E_l) for the (k <= l)
+        # pairs: gather the pairs' rows of [Re | Im] (the right factor from the doubled copy where
+        # k != l), multiply, fold the halves straight into the output rows.
         n_pix = e0.shape[0]
         split, left, right = scratch["split"], scratch["left"], scratch["right"]
-        np.copyto(split[:, :n_pix], modes.real, casting="same_kind")
-        np.copyto(split[:, n_pix:], modes.imag, casting="same_kind")
+        np.copyto(split[:k, :n_pix], modes.real)
+        np.copyto(split[:k, n_pix:], modes.imag)
+        np.multiply(split[:k], 2.0, out=split[k:])
         np.take(split, self.products[:, 0], axis=0, out=left, mode="clip")
-        np.take(split, self.products[:, 1], axis=0, out=right, mode="clip")
+        np.take(split, self._weighted_right, axis=0, out=right, mode="clip")
         np.multiply(left, right, out=left)
-        products = left[:, :n_pix]
-        products += left[:, n_pix:]
+        products = out[quad]
+        np.add(left[:, :n_pix], left[:, n_pix:], out=products)
         if self.second_order:
             second = scratch["second"]
             np.take(fields, self._second_fields, axis=0, out=second, mode="clip")
             second *= np.conj(e0)  # conj(E_0) E_kl
-            products -= second.real
-        np.multiply(products.T, self._weights.T, out=out[:, quad])
+            np.multiply(second.real, self._weights, out=left[:, :n_pix])
+            products -= left[:, :n_pix]
 
     def min_frames(self, method: str, n_pixels: int) -> int:
         """Fewest frames a solver needs: PL/AL are minimum-norm (any T >= 1); the joint solve

@@ -26,6 +26,8 @@ from rtfa.regression import RegressionForm
 
 METHODS = ("PL", "AL", "joint")
 RIDGE = 1e-10
+PIXEL_BLOCK = 16
+"""Pixels copied to pixel-major order at a time by the normal-matrix builder."""
 
 
 @dataclass(frozen=True)
@@ -80,24 +82,30 @@ def _normal_matrices(rows: np.ndarray, y: np.ndarray, scale: np.ndarray, root_we
     """Per-pixel augmented normal matrices M_p = W_p^H W_p, W_p = [H_p / scale, y_p] (rows weighted
     by ``root_weights`` (P, T) if given), as (P, U+1, U+1) in double precision.
 
-    One pixel at a time (its (T, U+1) block stays in cache), one SYRK/HERK each: half the work of
-    a general product, and no (P, T, U) double-precision copy of the stored rows.
+    ``rows`` (P, T, U) may be any view (the accumulator's is pixel-last in memory): it is copied
+    to pixel-major order a block of ``PIXEL_BLOCK`` pixels at a time (whole cache lines), then
+    each pixel's (T, U+1) block, in cache, gets one SYRK/HERK: half the work of a general
+    product and no (P, T, U) double-precision copy.
     """
     n_pix, frames, u = rows.shape
     dtype = np.result_type(rows.dtype, np.float64)
     work = np.empty((frames, u + 1), dtype)
+    block = np.empty((min(PIXEL_BLOCK, n_pix), frames, u), rows.dtype)
     inverse = 1.0 / scale
     herk = get_blas_funcs("herk" if np.iscomplexobj(work) else "syrk", (work,))
     out = np.empty((n_pix, u + 1, u + 1), dtype)
-    for p in range(n_pix):
-        np.multiply(rows[p], inverse, out=work[:, :u])
-        work[:, u] = y[p]
-        if root_weights is not None:
-            work *= root_weights[p][:, None]
-        # work.T is Fortran-ordered (no copy); trans=0 gives the upper triangle of conj(W^H W).
-        upper = herk(1.0, work.T, trans=0, lower=0)
-        np.add(np.conj(upper), upper.T, out=out[p])
-        out[p].flat[:: u + 2] = np.real(upper.diagonal())
+    for start in range(0, n_pix, PIXEL_BLOCK):
+        stop = min(start + PIXEL_BLOCK, n_pix)
+        np.copyto(block[: stop - start], rows[start:stop])
+        for p in range(start, stop):
+            np.multiply(block[p - start], inverse, out=work[:, :u])
+            work[:, u] = y[p]
+            if root_weights is not None:
+                work *= root_weights[p][:, None]
+            # work.T is Fortran-ordered (no copy); trans=0 gives the upper triangle of conj(W^H W).
+            upper = herk(1.0, work.T, trans=0, lower=0)
+            np.add(np.conj(upper), upper.T, out=out[p])
+            out[p].flat[:: u + 2] = np.real(upper.diagonal())
     return out
 
 
