@@ -43,12 +43,14 @@ def reader(args):
     out = np.empty(r.shape, r.dtype)
     t_end = time.monotonic() + args.max_seconds
     while len(cnt0) < args.count and time.monotonic() < t_end:
-        try:
-            frame, info = r.read(timeout=args.timeout, out=out)
+        try:   # the first frame may wait for a writer process still starting up
+            frame, info = r.read(timeout=args.timeout if cnt0 else args.first_timeout, out=out)
         except TimeoutError:
             if args.until_relinked_count:
                 continue
             break
+        if not cnt0:
+            t_end = time.monotonic() + args.max_seconds
         cnt0.append(info.cnt0)
         lost.append(info.lost)
         relinked.append(info.relinked)
@@ -78,7 +80,10 @@ def main():
     p.add_argument("--count", type=int, default=-1, help="frames; -1 = forever")
     p.add_argument("--delay", type=float, default=0.0, help="s before the first frame")
     p.add_argument("--timeout", type=float, default=2.0)
-    p.add_argument("--max-seconds", type=float, default=60.0)
+    p.add_argument("--first-timeout", type=float, default=20.0,
+                   help="s to wait for the first frame (a writer process starting up)")
+    p.add_argument("--max-seconds", type=float, default=60.0, help="s of reading after the "
+                   "first frame")
     p.add_argument("--until-relinked-count", type=int, default=0)
     p.add_argument("--hold", action="store_true", help="sleep after reading (slot tests)")
     args = p.parse_args()
