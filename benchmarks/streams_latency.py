@@ -1,55 +1,158 @@
-"""Writer-to-reader hand-off latency and the sustained rate of streams (a script, not a test).
+"""Writer-to-reader latency, sustained rate and per-call costs of streams (a script, not a test).
 
-    python benchmarks/streams_latency.py [--frames 20000] [--rate 1000]
+    python benchmarks/streams_latency.py [--frames 20000] [--rate 1000] [--rings 64,1024]
 
-Latency: the writer stamps atime = CLOCK_REALTIME just before ``write``; the reader, in another
-process, subtracts it from CLOCK_REALTIME when ``read`` returns. 64x64 float32 frames.
-Sustained rate: the writer runs free (or paced) for a few seconds with one reader; the rate
-counts only runs where the reader lost no frame.
+1. Per-call costs, one process (min over repeats of many calls): Stream.write and its parts,
+   Reader.read of a frame already there and its parts, the semaphore calls.
+2. One-way latency, reader in another process, 64x64 float32 at ``--rate`` Hz: the writer
+   stamps atime = CLOCK_REALTIME just before ``write``; the reader subtracts it from
+   CLOCK_REALTIME when ``read`` returns. For the blocking reader and the spinning one, each next
+   to the floor of the same hand-off done with bare semaphores (no stream code: one ctypes
+   sem_post, one sem_timedwait or a poll of a counter), and the ratio of the p50s.
+3. Maximum sustained rate with one reader, per ring depth: a run passes when the reader got
+   every frame written, in order (cnt0 + 1 each time) and lost none. The free-running writer is
+   tried first; when it loses frames the rate is bisected between a passing and a failing one.
+
+The machine's load average is printed before every part (our own two processes add to it).
 """
 import argparse
+import ctypes
+import datetime
 import json
+import mmap
 import os
+import platform
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from streams import Stream  # noqa: E402
+from streams import FrameInfo, Stream  # noqa: E402
+from streams import semaphore  # noqa: E402
 
 SHAPE = (64, 64)
+_NS = 1_000_000_000
 
 
-def reader_main(name, frames, seconds, spin):
+def load() -> str:
+    return "load average %.2f %.2f %.2f" % os.getloadavg()
+
+
+def percentiles(lat_ns) -> str:
+    us = np.asarray(lat_ns) / 1e3
+    if us.size == 0:
+        return "no frames"
+    return (f"p50 {np.percentile(us, 50):7.1f} us   p99 {np.percentile(us, 99):8.1f} us   "
+            f"max {us.max():9.1f} us")
+
+
+# ---------------------------------------------------------------- 1. per-call costs
+def per_call(label: str, fn, n: int = 20000, repeat: int = 7) -> float:
+    """Min over ``repeat`` runs of the mean cost of ``fn()`` (us), printed."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter_ns() - t0) / n / 1e3)
+    print(f"  {label:<64} {best:6.2f} us")
+    return best
+
+
+def breakdown():
+    s = Stream.create("bench_calls", SHAPE, "float32", ring=64)
+    r = s.reader()
+    frame = np.ones(SHAPE, np.float32)
+    out = np.empty(SHAPE, np.float32)
+    mine = r._sem
+    print("Stream.write (10 semaphores, one reader slot claimed and drained):")
+
+    def write_drained():
+        s.write(frame)
+        mine.trywait()
+
+    write_and_drain = per_call("write() + the reader's sem_trywait", write_drained)
+    post_and_drain = per_call("  sem_post + sem_trywait", lambda: (mine.post(), mine.trywait()))
+    post = per_call("  sem_post alone (nobody waiting)", mine.post)
+    mine.flush()
+    per_call("  two 16 KB frame copies (data + ring slot)",
+             lambda: (s._data.__setitem__(Ellipsis, frame),
+                      s._cb_slots[1].__setitem__(Ellipsis, frame)))
+    per_call("  two CLOCK_REALTIME reads + divmod", lambda: (
+        divmod(time.clock_gettime_ns(time.CLOCK_REALTIME), _NS),
+        divmod(time.clock_gettime_ns(time.CLOCK_REALTIME), _NS)))
+    for sem in s._sems:                       # all at the cap: only the value reads remain
+        while sem.value() < 10:
+            sem.post()
+    per_call("  10 semaphore values read, none below the cap", lambda: s._sem_array.post_below(
+        10, s._wpid, os.getpid()))
+    per_call("  same with sem_getvalue through ctypes (ImageStreamIO's way)",
+             lambda: [sem.value() < 10 for sem in s._sems])
+    for sem in s._sems:
+        sem.flush()
+    total_w = write_and_drain - (post_and_drain - post)
+    print(f"  => write() itself ~{total_w:.2f} us")
+    print("Reader.read of a frame already written (out= buffer, no wait):")
+
+    def write_read():
+        s.write(frame)
+        mine.trywait()
+        r.read(1.0, out=out)
+
+    total_r = per_call("write() + sem_trywait + read()", write_read) - write_and_drain
+    per_call("  seqlock read of the head (write flag, cnt0, CBcycle, CBindex)", s._head)
+    head = s._head()
+    per_call("  _copy_slot: 16 KB copy, metadata, seqlock check, FrameInfo",
+             lambda: s._copy_slot(r._next - 1, out, head))
+    per_call("  one 16 KB copy", lambda: out.__setitem__(Ellipsis, s._data))
+    per_call("  FrameInfo()", lambda: FrameInfo(1, 2, 3))
+    print(f"  => read() itself ~{total_r:.2f} us")
+    mine.post()
+    per_call("sem_timedwait on a posted semaphore (no sleep) + sem_post",
+             lambda: (mine.post(), mine.wait(1.0)))
+    r.close()
+    s.close()
+    os.unlink(s.path)
+
+
+# ---------------------------------------------------------------- 2. latency
+def reader_main(name: str, frames: int, spin: float, keep_latency: bool):
     r = Stream.open(name).reader()
     out = np.empty(SHAPE, np.float32)
     print("ready", flush=True)
-    lat = np.empty(frames, np.int64)
-    n = 0
-    t_end = time.monotonic() + seconds
-    while n < frames and time.monotonic() < t_end:
+    lat = np.empty(frames if keep_latency else 0, np.int64)
+    n = disorder = 0
+    last = None
+    clock = time.clock_gettime_ns
+    while n < frames:
         try:
             _, info = r.read(timeout=1.0, out=out, spin=spin)
         except TimeoutError:
             break
-        lat[n] = time.clock_gettime_ns(time.CLOCK_REALTIME) - info.atime_ns
+        if keep_latency:
+            lat[n] = clock(time.CLOCK_REALTIME) - info.atime_ns
+        if last is not None and info.cnt0 != last + 1 + info.lost:
+            disorder += 1                     # a frame out of order (skips are in lost)
+        last = info.cnt0
         n += 1
-    print(json.dumps({"n": n, "lost": r.lost, "lat_ns": lat[:n].tolist()}), flush=True)
+    print(json.dumps({"n": n, "lost": r.lost, "disorder": disorder,
+                      "lat_ns": lat[:n].tolist()}), flush=True)
 
 
-def start_reader(name, frames, seconds, spin):
-    proc = subprocess.Popen([sys.executable, __file__, "--reader", name, str(frames),
-                             str(seconds), str(spin)], stdout=subprocess.PIPE, text=True)
+def start_reader(name, frames, spin, keep_latency):
+    proc = subprocess.Popen([sys.executable, __file__, "--reader", name, str(frames), str(spin),
+                             str(int(keep_latency))], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "ready"
     return proc
 
 
-def write_paced(s, frames, rate, seconds=None):
-    """Write ``frames`` frames at ``rate`` Hz (0: free-running); return (written, elapsed s)."""
-    frame = np.zeros(SHAPE, np.float32)
+def pace(rate: float, seconds: float | None, frames: int, step):
+    """Call step() ``frames`` times at ``rate`` Hz (0: as fast as possible); (calls, elapsed s)."""
     period_ns = int(1e9 / rate) if rate else 0
     t0 = time.monotonic_ns()
     t_next = t0
@@ -64,56 +167,167 @@ def write_paced(s, frames, rate, seconds=None):
                     break
                 if left > 200_000:
                     time.sleep((left - 150_000) / 1e9)
-        s.write(frame, atime=(lambda ns: divmod(ns, 1_000_000_000))(
-            time.clock_gettime_ns(time.CLOCK_REALTIME)))
+        step()
         n += 1
     return n, (time.monotonic_ns() - t0) / 1e9
 
 
-def run_once(name, frames, rate, seconds, ring=64, spin=0.0):
+def run_stream(name, frames, rate, seconds, ring, spin, keep_latency):
+    """One writer here, one reader process; returns (written, elapsed s, reader's report)."""
     s = Stream.create(name, SHAPE, "float32", ring=ring)
-    proc = start_reader(name, frames, seconds + 5, spin)
-    written, elapsed = write_paced(s, frames, rate, seconds)
-    out, _ = proc.communicate(timeout=seconds + 30)
+    proc = start_reader(name, frames, spin, keep_latency)
+    frame = np.zeros(SHAPE, np.float32)
+    clock = time.clock_gettime_ns
+
+    def step():
+        s.write(frame, atime=divmod(clock(time.CLOCK_REALTIME), _NS))
+
+    written, elapsed = pace(rate, seconds, frames, step)
+    out, _ = proc.communicate(timeout=(seconds or frames / max(rate, 1)) + 60)
     s.close()
-    got = json.loads(out.strip().splitlines()[-1])
-    return written, elapsed, got
+    os.unlink(s.path)
+    return written, elapsed, json.loads(out.strip().splitlines()[-1])
+
+
+def floor_reader(mm, sem, frames: int, spin: bool, pipe_w: int):
+    """Child side of the floor test: wait on the bare semaphore (or poll the counter)."""
+    words = np.ndarray((2,), np.int64, buffer=mm, offset=64)
+    lat = []
+    last = 0
+    t_end = time.monotonic() + frames / 100 + 30
+    while last < frames and time.monotonic() < t_end:
+        if spin:
+            if words[1] == last:
+                continue
+        elif not sem.wait(1.0):
+            break
+        lat.append(time.clock_gettime_ns(time.CLOCK_REALTIME) - words[0])
+        last = words[1]
+    os.write(pipe_w, np.array(lat, np.int64).tobytes())
+
+
+def run_floor(frames: int, rate: float, spin: bool):
+    """The same hand-off with a bare ctypes semaphore between two processes: latencies (ns)."""
+    mm = mmap.mmap(-1, 4096)
+    anchor = ctypes.c_char.from_buffer(mm)
+    sem = semaphore.InFileSemaphore(ctypes.addressof(anchor))
+    sem.initialize(0)
+    words = np.ndarray((2,), np.int64, buffer=mm, offset=64)
+    pipe_r, pipe_w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.close(pipe_r)
+        try:
+            floor_reader(mm, sem, frames, spin, pipe_w)
+        finally:
+            os._exit(0)
+    os.close(pipe_w)
+    time.sleep(0.2)
+    count = [0]
+
+    def step():
+        words[0] = time.clock_gettime_ns(time.CLOCK_REALTIME)
+        count[0] += 1
+        words[1] = count[0]
+        sem.post()
+
+    pace(rate, None, frames, step)
+    chunks = []
+    while chunk := os.read(pipe_r, 1 << 20):
+        chunks.append(chunk)
+    os.close(pipe_r)
+    os.waitpid(pid, 0)
+    del words, anchor, sem
+    mm.close()
+    return np.frombuffer(b"".join(chunks), np.int64)
+
+
+def latency(args):
+    for spin in (0.0, args.spin):
+        mode = ("blocking on the semaphore" if spin == 0
+                else f"spinning up to {spin * 1e3:g} ms before blocking")
+        print(f"\nlatency, {SHAPE[0]}x{SHAPE[1]} float32 at {args.rate:.0f} Hz, reader {mode} "
+              f"({load()}):")
+        floor = run_floor(args.floor_frames, args.rate, spin > 0)
+        print(f"  bare semaphore hand-off, {floor.size} of {args.floor_frames}:  "
+              f"{percentiles(floor)}")
+        written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, spin,
+                                     True)
+        print(f"  Stream -> Reader, {got['n']} of {written} received, {got['lost']} lost, "
+              f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}")
+        if floor.size and got["n"]:
+            print(f"  p50 ratio stream / bare: "
+                  f"{np.median(got['lat_ns']) / np.median(floor):.2f}")
+
+
+# ---------------------------------------------------------------- 3. sustained rate
+def rate_trial(rate, ring, seconds):
+    written, elapsed, got = run_stream("bench_rate", 10**9, rate, seconds, ring, 0.0, False)
+    ok = got["lost"] == 0 and got["disorder"] == 0 and got["n"] == written
+    label = "free-running" if rate == 0 else f"paced at {rate:7.0f} Hz"
+    print(f"  ring {ring:5d}, writer {label}: wrote {written / elapsed:7.0f} Hz, reader got "
+          f"{got['n']} of {written}, lost {got['lost']}, {got['disorder']} out of order"
+          f"{'  PASS' if ok else ''}")
+    return ok, written / elapsed
+
+
+def sustained(args):
+    for ring in args.rings:
+        print(f"\nsustained rate, one blocking reader, ring {ring}, {args.rate_seconds:g} s per "
+              f"trial ({load()}):")
+        ok, top = rate_trial(0, ring, args.rate_seconds)
+        if ok:
+            print(f"  maximum sustained rate with ring {ring}: >= {top:.0f} Hz (the writer's "
+                  f"own maximum; no loss)")
+            continue
+        good, bad = 0.0, top
+        while bad - good > args.rate_precision * bad:
+            mid = good + 0.5 * (bad - good) if good else 0.25 * bad
+            ok, achieved = rate_trial(mid, ring, args.rate_seconds)
+            if ok:
+                good = achieved
+            else:
+                bad = mid
+        print(f"  maximum sustained rate with ring {ring}: {good:.0f} Hz "
+              f"(between {good:.0f} and {bad:.0f} Hz)")
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=int, default=20000)
-    p.add_argument("--rate", type=float, default=1000.0)
-    p.add_argument("--rate-seconds", type=float, default=3.0)
-    p.add_argument("--spin", type=float, default=0.002, help="reader spin for the second "
-                   "latency run (s)")
+    p.add_argument("--frames", type=int, default=20000, help="frames per latency run")
+    p.add_argument("--floor-frames", type=int, default=5000,
+                   help="frames per bare-semaphore floor run")
+    p.add_argument("--rate", type=float, default=1000.0, help="latency runs' rate (Hz)")
+    p.add_argument("--spin", type=float, default=0.002, help="reader spin of the second "
+                   "latency run (s); must exceed the frame period to help")
+    p.add_argument("--rings", type=lambda t: [int(x) for x in t.split(",")], default=[64, 1024],
+                   help="ring depths of the sustained-rate search")
+    p.add_argument("--rate-seconds", type=float, default=3.0, help="length of a rate trial (s)")
+    p.add_argument("--rate-precision", type=float, default=0.05,
+                   help="stop the rate bisection at this relative width")
+    p.add_argument("--skip", default="", help="comma list of parts to skip: calls,latency,rate")
     args = p.parse_args()
-    os.environ.setdefault("MILK_SHM_DIR", tempfile.mkdtemp(prefix="streams-bench-"))
-    for spin in (0.0, args.spin):
-        written, elapsed, got = run_once("bench_latency", args.frames, args.rate,
-                                         args.frames / args.rate + 10, spin=spin)
-        lat_us = np.array(got["lat_ns"]) / 1e3
-        mode = "blocking on the semaphore" if spin == 0 else f"spinning up to {spin * 1e3:g} ms"
-        print(f"latency, {SHAPE[0]}x{SHAPE[1]} float32 at {args.rate:.0f} Hz, reader {mode}: "
-              f"{got['n']} of {written} frames received, {got['lost']} lost")
-        print(f"  p50 {np.percentile(lat_us, 50):.1f} us   p99 {np.percentile(lat_us, 99):.1f} "
-              f"us   max {lat_us.max():.1f} us")
-    rate = 0.0
-    while True:
-        written, elapsed, got = run_once("bench_rate", 10**9, rate, args.rate_seconds)
-        achieved = got["n"] / elapsed
-        label = "free-running" if rate == 0 else f"paced at {rate:.0f} Hz"
-        print(f"rate, one reader, writer {label}: wrote {written / elapsed:.0f} Hz, read "
-              f"{achieved:.0f} Hz, lost {got['lost']}")
-        if got["lost"] == 0:
-            print(f"maximum sustained rate (no loss): {written / elapsed:.0f} Hz")
-            break
-        rate = 0.8 * achieved
-    print(f"(cpus: {os.cpu_count()}, load average {os.getloadavg()[0]:.2f})")
+    skip = set(filter(None, args.skip.split(",")))
+    os.environ["MILK_SHM_DIR"] = tempfile.mkdtemp(prefix="streams-bench-")
+    print(f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
+          f"{os.cpu_count()} cpus ({platform.processor() or platform.machine()}), "
+          f"Python {platform.python_version()}, numpy {np.__version__}, "
+          f"semaphore counts read from memory: {semaphore.VALUE_WORD_IS_COUNT}; {load()}")
+    with threadpool_limits(limits=1):
+        if "calls" not in skip:
+            print("\nper-call costs, one process, min over 7 runs of 20000 calls "
+                  f"({load()}):")
+            breakdown()
+        if "latency" not in skip:
+            latency(args)
+        if "rate" not in skip:
+            sustained(args)
+    print(f"\n(end: {load()})")
+    shutil.rmtree(os.environ["MILK_SHM_DIR"])
 
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--reader":
-        reader_main(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]))
+        reader_main(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), bool(int(sys.argv[5])))
     else:
         main()
