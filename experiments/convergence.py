@@ -62,10 +62,10 @@ def summarize(params, results, folder):
     for (sweep, label, _, zernikes, strehl), run in zip(_points(params), results):
         methods = {}
         for method, variance in run["variance"].items():
-            converged, floor = convergence_point(run["exposures"], variance)
+            converged, floor = convergence_point(run["exposures"], variance, reference=run["variance_ncpa"])
             methods[method] = {"variance": variance, "converged_at": converged, "floor": floor}
         sweeps[sweep].append({"label": label, "search_functions": len(zernikes), "target_strehl": strehl,
-                              "mean_strehl": run["strehl"], "exposures": run["exposures"], "methods": methods})
+                              "mean_strehl": run["strehl"], "variance_ncpa": run["variance_ncpa"], "exposures": run["exposures"], "methods": methods})
     files, rows = [], []
     for sweep, curves in sweeps.items():
         figure, axes = figures.new_figure(1, 3, (4.0, 3.3))
@@ -80,7 +80,8 @@ def summarize(params, results, folder):
     notes = (f"Cells: exposures to convergence / floor (rad²) for PL; AL; joint. Rule: the floor is the median "
              f"variance over the last {CONVERGENCE_TAIL:.0%} of the checkpoints; a curve has converged at the first "
              f"checkpoint after which every checkpoint stays within a factor {CONVERGENCE_BAND:g} of the floor "
-             "(— : still outside that band at the last checkpoint).")
+             "(— : still outside that band at the last checkpoint, or a floor not below the NCPA's own variance "
+             f"divided by {CONVERGENCE_BAND:g}: the estimate has not learnt the NCPA).")
     summary = {"sweeps": sweeps,
                "convergence_rule": {"band": CONVERGENCE_BAND, "tail_fraction": CONVERGENCE_TAIL,
                                     "definition": notes.split("Rule: ")[1]}}

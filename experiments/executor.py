@@ -9,7 +9,9 @@ A :class:`Task` is a module-level function plus keyword arguments (picklable), c
 - :class:`DaskExecutor` submits them to an existing Dask cluster (``dask://host:port``); the
   ``dask.distributed`` extra is imported only then. Progress advances task by task.
 
-Results never depend on the executor: every task carries its own seed.
+Results never depend on the executor: every task carries its own seed and runs with one BLAS
+thread (:data:`TASK_BLAS_THREADS`) wherever it runs, so the same seed gives bit-identical numbers
+in-process, in local workers and on Dask (BLAS reductions round differently per thread count).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from experiments.progress import ProgressBar
 
 PROGRESS_INTERVAL = 0.25
 """Seconds between progress messages from a worker process."""
+TASK_BLAS_THREADS = 1
+"""BLAS threads of every task: parallelism comes from running tasks side by side."""
 
 
 @dataclass(frozen=True)
@@ -54,9 +58,12 @@ class TaskError(RuntimeError):
 
 
 def _timed_call(function, kwargs, progress) -> Completed:
-    start = time.perf_counter()
-    result = function(**kwargs, progress=progress)
-    return Completed(result, time.perf_counter() - start)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(TASK_BLAS_THREADS):
+        start = time.perf_counter()
+        result = function(**kwargs, progress=progress)
+        return Completed(result, time.perf_counter() - start)
 
 
 def _ignore_progress(frames: int) -> None:
@@ -72,11 +79,8 @@ def available_cores() -> int:
 _worker_queue = None
 
 
-def _init_worker(progress_queue, threads: int) -> None:
+def _init_worker(progress_queue) -> None:
     global _worker_queue
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(threads)
     _worker_queue = progress_queue
 
 
@@ -102,11 +106,11 @@ def _run_in_worker(index: int, function, kwargs) -> Completed:
 class LocalExecutor:
     """Run tasks here (``jobs=1``) or in ``jobs`` spawned worker processes."""
 
-    def __init__(self, jobs: int | None = None, threads_per_job: int = 1):
+    def __init__(self, jobs: int | None = None):
         jobs = available_cores() if jobs is None else jobs
         if not isinstance(jobs, int) or jobs < 1:
             raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
-        self.jobs, self.threads_per_job = jobs, int(threads_per_job)
+        self.jobs = jobs
 
     def describe(self) -> str:
         return "in-process" if self.jobs == 1 else f"{self.jobs} local worker processes"
@@ -144,7 +148,7 @@ class LocalExecutor:
                 bar.advance(frames)
 
         with ProcessPoolExecutor(max_workers=min(self.jobs, len(tasks)), mp_context=context,
-                                 initializer=_init_worker, initargs=(progress_queue, self.threads_per_job)) as pool:
+                                 initializer=_init_worker, initargs=(progress_queue,)) as pool:
             futures = {pool.submit(_run_in_worker, i, t.function, t.kwargs): i for i, t in enumerate(tasks)}
             pending = set(futures)
             while pending:

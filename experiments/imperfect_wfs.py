@@ -3,9 +3,14 @@
 The rtfa case without a planet, with the WFS reporting a pupil-normalised Gaussian blur of phi_r
 (``WFSConfig(model="gaussian", kernel_width)``, the paper's Sec. 3.3). Two closed loops (ideal
 and blurred WFS) give the exposures to convergence (the rule of
-:func:`experiments.metrics.convergence_point` on the residual variance after each update), and
-one open-loop estimate with the blurred WFS (DM flat, so the true coefficients are known) gives
-the scale factor and the ratio correlation of the AL coefficients.
+:func:`experiments.metrics.loop_convergence_point`), and one open-loop estimate with the blurred
+WFS (DM flat, so the true coefficients are known) gives the scale factor and the ratio
+correlation of the coefficients.
+
+The estimate is the joint solve, not AL: with the blurred phi_r the per-pixel solves that AL
+averages are ill-conditioned (measured at sigma = 0.3 m, 450 frames: AL scale 4.8 with ratio
+correlation 0.78; joint 1.29 and 0.999), and the AL loop diverges. Both methods' open-loop
+numbers are reported.
 """
 
 from __future__ import annotations
@@ -14,7 +19,8 @@ import numpy as np
 
 from experiments import figures
 from experiments.executor import Task
-from experiments.metrics import convergence_point, ratio_correlation, scale_factor
+from experiments.metrics import (LOOP_CONVERGENCE_REDUCTION, convergence_point, loop_convergence_point,
+                                 ratio_correlation, scale_factor)
 from experiments.registry import Experiment, Outcome, Row
 from experiments.report import fmt
 from experiments.rtfa_loop import FULL as RTFA_FULL, RTFA_ZERNIKES, loop_kwargs
@@ -22,7 +28,7 @@ from experiments.setups import COSINE_MODE
 from experiments.tasks import run_closed_loop, run_estimate_curve
 from simulators import WFSConfig, ncpa_preset
 
-FULL = {**RTFA_FULL, "frames": 100 + 40 * 150, "kernel_width": 0.15, "open_loop_frames": 600}
+FULL = {**RTFA_FULL, "frames": 100 + 40 * 150, "kernel_width": 0.3, "open_loop_frames": 600, "method": "joint"}
 QUICK = {**FULL, "frames": 20 + 10 * 150, "start": 20, "open_loop_frames": 450}
 PAPER = {"slowdown": "29x (4400 exposures)", "scale_factor": "≠ 1 (overall scale error)",
          "ratio_correlation": "relative values right"}
@@ -46,40 +52,46 @@ def plan(params, seed):
 
 def summarize(params, results, folder):
     ideal, blurred, estimate = results
-    converged = {}
-    for name, run in (("ideal", ideal), ("imperfect", blurred)):
-        converged[name], _ = convergence_point(run["exposures"], run["variance"])
+    reduction = LOOP_CONVERGENCE_REDUCTION
+    loops = {"ideal": ideal, "imperfect": blurred}
+    converged = {name: loop_convergence_point(run["exposures"], run["variance"], run["variance_initial"], reduction)
+                 for name, run in loops.items()}
+    floors = {name: convergence_point(run["exposures"], run["variance"])[1] for name, run in loops.items()}
     true = np.asarray(estimate["true_coefficients"])
     coefficients = {m: np.asarray(c) for m, c in estimate["coefficients"].items()}
-    al = coefficients[params["method"]]
+    method = params["method"]
+    chosen = coefficients[method]
     slowdown = (converged["imperfect"] / converged["ideal"]
                 if converged["ideal"] and converged["imperfect"] else None)
     summary = {"convergence_exposures_ideal": converged["ideal"],
                "convergence_exposures_imperfect": converged["imperfect"], "slowdown": slowdown,
-               "scale_factor": scale_factor(al, true), "ratio_correlation": ratio_correlation(al, true),
-               "scale_factor_joint": scale_factor(coefficients["joint"], true),
-               "ratio_correlation_joint": ratio_correlation(coefficients["joint"], true),
+               "scale_factor": scale_factor(chosen, true), "ratio_correlation": ratio_correlation(chosen, true),
+               "method": method, "convergence_reduction": reduction, "floor": floors,
+               "scale_factor_by_method": {m: scale_factor(c, true) for m, c in coefficients.items()},
+               "ratio_correlation_by_method": {m: ratio_correlation(c, true) for m, c in coefficients.items()},
                "kernel_width_m": params["kernel_width"], "labels": estimate["labels"],
-               "coefficients_true": true, "coefficients_estimated": al, "coefficients_joint": coefficients["joint"],
+               "coefficients_true": true, "coefficients_estimated": chosen,
+               "coefficients_by_method": coefficients,
                "variance_per_update": {"ideal": ideal["variance"], "imperfect": blurred["variance"]},
                "exposures": ideal["exposures"]}
     files = figures.loop_history(folder, "imperfect_wfs", {"ideal WFS": ideal, "Gaussian WFS": blurred}, ideal["pupil"])
     figure, axes = figures.new_figure(1, 1, (7.0, 3.4))
-    figures.bar_chart(axes[0, 0], estimate["labels"], {"true": true, "AL (Gaussian WFS)": al,
-                                                       "joint (Gaussian WFS)": coefficients["joint"]}, "coefficient (rad)")
+    figures.bar_chart(axes[0, 0], estimate["labels"],
+                      {"true": true, **{f"{m} (Gaussian WFS)": c for m, c in coefficients.items()}}, "coefficient (rad)")
     axes[0, 0].tick_params(axis="x", labelsize="x-small", rotation=60)
     files.append(figures.save(figure, folder / "imperfect_wfs_coefficients.png"))
     rows = [Row("exposures to convergence, ideal / Gaussian WFS",
                 f"{fmt(converged['ideal'])} / {fmt(converged['imperfect'])}", "~150 / 4400"),
             Row("slowdown", fmt(slowdown), PAPER["slowdown"]),
-            Row("scale factor (AL; joint)", f"{fmt(summary['scale_factor'])}; {fmt(summary['scale_factor_joint'])}",
-                PAPER["scale_factor"]),
-            Row("ratio correlation (AL; joint)",
-                f"{fmt(summary['ratio_correlation'])}; {fmt(summary['ratio_correlation_joint'])}",
-                PAPER["ratio_correlation"]),
-            Row("final variance, ideal / Gaussian (rad²)", f"{fmt(ideal['variance'][-1])} / {fmt(blurred['variance'][-1])}",
-                "—")]
-    notes = (f"Gaussian kernel σ = {params['kernel_width']} m in the pupil ({params['kernel_width'] / (8.0 / params['pupil_samples']):.1f} "
+            *(Row(f"{key.replace('_', ' ')} ({m}{', the loops' if m == method else ''})",
+                  fmt(summary[f"{key}_by_method"][m]), PAPER[key])
+              for key in ("scale_factor", "ratio_correlation") for m in coefficients),
+            Row("floor (median of the last third of the updates), ideal / Gaussian (rad²)",
+                f"{fmt(floors['ideal'])} / {fmt(floors['imperfect'])}", "— (less stable)")]
+    notes = (f"Loops and open-loop estimate by the {method} solve (AL's per-pixel solves are ill-conditioned "
+             f"with the blurred φ_r). Convergence: the first update after which the residual NCPA variance stays "
+             f"≤ initial / {reduction:g} (99% removed). "
+             f"Gaussian kernel σ = {params['kernel_width']} m in the pupil ({params['kernel_width'] / (8.0 / params['pupil_samples']):.1f} "
              f"samples). Scale factor: least-squares s in â ≈ s a over the {len(true)} search modes after "
              f"{params['open_loop_frames']} open-loop exposures; ratio correlation: the uncentred correlation "
              "â·a / (|â||a|), 1 when â ∝ a.")

@@ -52,7 +52,8 @@ def estimate_curve(bench, accumulator, frames: int, checkpoint: int, methods=CUR
     -------
     dict with ``exposures`` (checkpoints), ``variance`` {method: [rad^2 per checkpoint]},
     ``coefficients`` {method: final (K,) estimate}, the final ``results`` {method: EstimateResult}
-    and ``strehl`` (mean instantaneous Strehl of the frames used).
+    ``strehl`` (mean instantaneous Strehl of the frames used) and ``variance_ncpa``, the variance
+    of the true NCPA (that of the zero estimate), rad^2.
     """
     truth = bench.ncpa_phase
     basis, pupil = accumulator.basis, bench.pupil
@@ -78,6 +79,7 @@ def estimate_curve(bench, accumulator, frames: int, checkpoint: int, methods=CUR
         "coefficients": {m: solved[m] for m in methods},
         "results": {m: solved[f"_{m}_result"] for m in ("AL", "joint") if f"_{m}_result" in solved},
         "strehl": float(np.mean(strehl)),
+        "variance_ncpa": pupil_variance(truth, pupil),
     }
 
 

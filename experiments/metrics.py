@@ -15,6 +15,8 @@ CONVERGENCE_BAND = 2.0
 """A converged curve stays within this factor of its floor, above and below (variance units)."""
 CONVERGENCE_TAIL = 1 / 3
 """The floor is the median over this final fraction of the checkpoints."""
+LOOP_CONVERGENCE_REDUCTION = 100.0
+"""A closed loop has converged once its residual NCPA variance stays this factor below the initial."""
 
 
 def pupil_mask(pupil: np.ndarray) -> np.ndarray:
@@ -36,7 +38,8 @@ def peak_to_valley(phase: np.ndarray, pupil: np.ndarray) -> float:
     return float(values.max() - values.min())
 
 
-def convergence_point(exposures, variance, band: float = CONVERGENCE_BAND, tail: float = CONVERGENCE_TAIL):
+def convergence_point(exposures, variance, band: float = CONVERGENCE_BAND, tail: float = CONVERGENCE_TAIL,
+                      reference: float | None = None):
     """Exposures to convergence and the floor of one convergence curve (paper Sec. 2).
 
     The paper calls a curve converged "where the variance difference is minimized and stable".
@@ -47,8 +50,12 @@ def convergence_point(exposures, variance, band: float = CONVERGENCE_BAND, tail:
     - the curve has **converged at** the first checkpoint from which every later checkpoint lies
       within a factor ``band`` of F (``F / band <= v <= F * band``).
 
+    - with ``reference`` (the variance of the NCPA itself, i.e. of the zero estimate), a floor
+      not below ``reference / band`` is no convergence: the estimate has not learnt the NCPA.
+
     Returns ``(exposures_to_convergence, floor)``; the first is None when even the last
-    checkpoint lies outside the band (the curve is still moving at the end of the run).
+    checkpoint lies outside the band (the curve is still moving at the end of the run) or the
+    floor is not below ``reference / band``.
 
     Parameters
     ----------
@@ -72,11 +79,33 @@ def convergence_point(exposures, variance, band: float = CONVERGENCE_BAND, tail:
     n_tail = max(2, math.ceil(tail * len(variance)))
     floor = float(np.median(variance[-n_tail:]))
     inside = (variance >= floor / band) & (variance <= floor * band)
-    if not inside[-1]:
+    if not inside[-1] or (reference is not None and floor >= reference / band):
         return None, floor
     outside = np.flatnonzero(~inside)
     first = 0 if outside.size == 0 else outside[-1] + 1
     return float(exposures[first]), floor
+
+
+def loop_convergence_point(exposures, variance, initial: float, reduction: float = LOOP_CONVERGENCE_REDUCTION):
+    """Exposures a closed loop needs to converge: the first update after which the residual
+    NCPA variance stays at or below ``initial / reduction`` (rad^2) for the rest of the run.
+
+    With gain g an exact estimate leaves (1 - g)^2 of the variance per update (0.04 at g = 0.8),
+    so the default 100 (99% of the NCPA variance removed) takes an ideal loop two updates; a
+    loop whose floor or fluctuations reach above the threshold converges later or never (None:
+    the last update is above it).
+    """
+    exposures, variance = np.asarray(exposures, float), np.asarray(variance, float)
+    if exposures.ndim != 1 or exposures.shape != variance.shape or len(exposures) < 1:
+        raise ValueError(f"exposures and variance must be 1-D of the same non-zero length, got shapes "
+                         f"{exposures.shape} and {variance.shape}")
+    if not (math.isfinite(initial) and initial > 0 and math.isfinite(reduction) and reduction > 1):
+        raise ValueError(f"initial must be a variance > 0 and reduction a factor > 1, got {initial!r}, {reduction!r}")
+    above = ~(np.isfinite(variance) & (variance <= initial / reduction))
+    if above[-1]:
+        return None
+    outside = np.flatnonzero(above)
+    return float(exposures[0 if outside.size == 0 else outside[-1] + 1])
 
 
 def scale_factor(estimated, true) -> float:

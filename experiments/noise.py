@@ -6,6 +6,10 @@ kept in I as the paper's future-work text does, although our science camera is a
 star gives ~2.4x fewer photons per frame in H: 93.3 photons cm^-2 s^-1 A^-1 over 0.29 um). The
 paper's 1e10 photons/ms/m^2 is I = -7.9. Detector 'full': Poisson photons + 1 e- rms read noise,
 uint16 counts. The RTFA loop of the rtfa case (no planet), with and without photon-noise weighting.
+
+The loops use the joint solve: AL averages per-pixel solves of 1 + K + K(K+1)/2 = 120 unknowns
+from T_c = 150 noisy frames, and with photon noise its loop diverges (one AL run, I = 5, is kept
+as the evidence).
 """
 
 from __future__ import annotations
@@ -30,20 +34,26 @@ def star_flux_from_i_magnitude(magnitude: float) -> float:
     return per_m2_per_ms * 10 ** (-0.4 * magnitude)
 
 
-FULL = {**RTFA_FULL, "frames": 10000, "magnitudes": [5.0, 8.0], "read_noise": 1.0, "checkpoints": [2500, 10000]}
-QUICK = {**FULL, "frames": 1000, "magnitudes": [5.0], "checkpoints": [1000]}
+FULL = {**RTFA_FULL, "frames": 10000, "magnitudes": [5.0, 8.0], "read_noise": 1.0, "checkpoints": [2500, 10000],
+        "method": "joint", "al_frames": 2500}
+QUICK = {**FULL, "frames": 1000, "magnitudes": [5.0], "checkpoints": [1000], "al_frames": 470}
 
 
 def _runs(params):
-    return [(f"I={m:g}{', weighted' if w else ''}", m, w) for m in params["magnitudes"] for w in (False, True)]
+    """(label, I magnitude, weighting, method, frames) of every loop."""
+    runs = [(f"I={m:g}{', weighted' if w else ''}", m, w, params["method"], params["frames"])
+            for m in params["magnitudes"] for w in (False, True)]
+    m = params["magnitudes"][0]
+    return [*runs, (f"I={m:g}, AL", m, False, "AL", params["al_frames"])]
 
 
 def plan(params, seed):
     detector = DetectorConfig(model="full", read_noise=params["read_noise"])
     return [Task(run_closed_loop,
-                 loop_kwargs(params, seed, detector=detector, star_flux=star_flux_from_i_magnitude(m), weighting=w),
-                 params["frames"], f"noise-{label}")
-            for label, m, w in _runs(params)]
+                 loop_kwargs(params, seed, detector=detector, star_flux=star_flux_from_i_magnitude(m), weighting=w,
+                             method=method, frames=frames),
+                 frames, f"noise-{label}")
+            for label, m, w, method, frames in _runs(params)]
 
 
 def _reduction_at(run, exposures_total, start):
@@ -54,25 +64,28 @@ def _reduction_at(run, exposures_total, start):
 
 def summarize(params, results, folder):
     table = {}
-    for (label, magnitude, weighted), run in zip(_runs(params), results):
-        table[label] = {"magnitude_I": magnitude, "weighting": weighted,
+    for (label, magnitude, weighted, method, frames), run in zip(_runs(params), results):
+        table[label] = {"magnitude_I": magnitude, "weighting": weighted, "method": method, "frames": frames,
                         "star_photons_per_frame": run["star_photons_per_frame"],
                         "variance_reduction": {str(c): _reduction_at(run, c, params["start"])
-                                               for c in params["checkpoints"]},
+                                               for c in [c for c in params["checkpoints"] if c <= frames] or [frames]},
                         "variance_per_update": run["variance"], "exposures": run["exposures"]}
     summary = {"runs": table, "star_flux_I0_photons_per_ms_m2": star_flux_from_i_magnitude(0.0)}
-    files = figures.loop_history(folder, "noise", {label: run for (label, _, _), run in zip(_runs(params), results)},
+    files = figures.loop_history(folder, "noise", {label: run for (label, *_), run in zip(_runs(params), results)},
                                  results[0]["pupil"])
     rows = [Row(f"variance reduction {label} ({fmt(v['star_photons_per_frame'])} photons/frame), after "
-                + ", ".join(params["checkpoints"].__str__() for _ in [0]),
-                " / ".join(fmt(v["variance_reduction"][str(c)]) for c in params["checkpoints"]), "— (beyond the paper)")
+                + " / ".join(v["variance_reduction"]) + " exposures",
+                " / ".join(fmt(r) for r in v["variance_reduction"].values()), "— (beyond the paper)")
             for label, v in table.items()]
-    return Outcome(summary, rows, files)
+    notes = (f"Loops by the {params['method']} solve; the AL run shows why (a reduction < 1: the loop diverges). "
+             "Weighting: photon-noise weights 1 / max(I_model, 1), iteratively reweighted.")
+    return Outcome(summary, rows, files, notes)
 
 
 EXPERIMENT = Experiment(
     name="noise", title="the RTFA loop with photon and read noise", paper="beyond",
     setup=("The rtfa case (no planet) with photon noise at I = 5 and 8 on the 8 m pupil (I-band photon rate, see "
-           "docs/reproduction.md) and 1 e- rms read noise, with and without photon-noise weighting."),
+           "docs/reproduction.md) and 1 e- rms read noise, joint solve, with and without photon-noise weighting; "
+           "one AL loop at I = 5 for comparison."),
     full=FULL, quick=QUICK, plan=plan, summarize=summarize,
 )
