@@ -69,3 +69,27 @@ def test_scale_factor_and_ratio_correlation():
     assert metrics.ratio_correlation(np.array([0, 0, 0, 0, 1.0]), true) == pytest.approx(0.0)
     with pytest.raises(ValueError, match="all zero"):
         metrics.scale_factor(true, np.zeros(5))
+
+
+def test_a_curve_that_never_learns_the_ncpa_has_not_converged():
+    exposures = np.arange(25, 501, 25)
+    flat = np.full(exposures.shape, 45.0)  # stays at the NCPA's own variance (46 rad^2)
+    assert metrics.convergence_point(exposures, flat)[0] == 25  # stable, but ...
+    point, floor = metrics.convergence_point(exposures, flat, reference=46.0)
+    assert point is None and floor == 45.0  # ... no better than the zero estimate
+    learnt = 46.0 * np.exp(-exposures / 25.0) + 1e-3
+    assert metrics.convergence_point(exposures, learnt, reference=46.0)[0] is not None
+
+
+def test_loop_convergence_of_an_ideal_and_a_floored_loop():
+    exposures = np.arange(150, 16 * 150 + 1, 150)
+    ideal = 1e-2 * 0.04 ** np.arange(1, 17)  # gain 0.8, exact estimates: (1 - g)^2 per update
+    assert metrics.loop_convergence_point(exposures, ideal, 1e-2) == 300  # 4e-4 > 1e-4, then below
+    floored = np.maximum(ideal, 2e-4)  # an additive bias sets a floor above initial / 100
+    assert metrics.loop_convergence_point(exposures, floored, 1e-2) is None
+    assert metrics.loop_convergence_point(exposures, floored, 1e-2, reduction=10) == 150
+    excursion = ideal.copy()
+    excursion[9] = 5e-4  # an unstable update delays convergence past it
+    assert metrics.loop_convergence_point(exposures, excursion, 1e-2) == 11 * 150
+    with pytest.raises(ValueError, match="reduction"):
+        metrics.loop_convergence_point(exposures, ideal, 1e-2, reduction=1.0)
