@@ -52,69 +52,65 @@ def percentiles(lat_ns) -> str:
 
 
 # ---------------------------------------------------------------- 1. per-call costs
-def per_call(label: str, fn, n: int = 20000, repeat: int = 7) -> float:
-    """Min over ``repeat`` runs of the mean cost of ``fn()`` (us), printed."""
-    best = float("inf")
-    for _ in range(repeat):
+def per_call(label: str, fn, n: int = 100, rounds: int = 300, setup=None) -> float:
+    """Median over ``rounds`` of the mean cost of ``n`` calls of ``fn()`` (us), printed.
+
+    ``setup()`` runs untimed before each round.
+    """
+    per_round = []
+    for _ in range(rounds):
+        if setup is not None:
+            setup()
         t0 = time.perf_counter_ns()
         for _ in range(n):
             fn()
-        best = min(best, (time.perf_counter_ns() - t0) / n / 1e3)
-    print(f"  {label:<64} {best:6.2f} us")
-    return best
+        per_round.append((time.perf_counter_ns() - t0) / n / 1e3)
+    median = float(np.median(per_round))
+    print(f"  {label:<66} {median:6.2f} us  (min {min(per_round):5.2f})")
+    return median
 
 
 def breakdown():
-    s = Stream.create("bench_calls", SHAPE, "float32", ring=64)
-    r = s.reader()
+    ring = 64
+    s = Stream.create("bench_calls", SHAPE, "float32", ring=ring)
     frame = np.ones(SHAPE, np.float32)
     out = np.empty(SHAPE, np.float32)
-    mine = r._sem
-    print("Stream.write (10 semaphores, one reader slot claimed and drained):")
-
-    def write_drained():
-        s.write(frame)
-        mine.trywait()
-
-    write_and_drain = per_call("write() + the reader's sem_trywait", write_drained)
-    post_and_drain = per_call("  sem_post + sem_trywait", lambda: (mine.post(), mine.trywait()))
-    post = per_call("  sem_post alone (nobody waiting)", mine.post)
-    mine.flush()
+    for _ in range(10):
+        s.write(frame)                        # every semaphore at the cap of 10
+    print("Stream.write, 64x64 float32, ring 64, 10 semaphores:")
+    at_cap = per_call("write(), every semaphore at the cap (nothing to post)",
+                      lambda: s.write(frame))
     per_call("  two 16 KB frame copies (data + ring slot)",
              lambda: (s._data.__setitem__(Ellipsis, frame),
                       s._cb_slots[1].__setitem__(Ellipsis, frame)))
     per_call("  two CLOCK_REALTIME reads + divmod", lambda: (
         divmod(time.clock_gettime_ns(time.CLOCK_REALTIME), _NS),
         divmod(time.clock_gettime_ns(time.CLOCK_REALTIME), _NS)))
-    for sem in s._sems:                       # all at the cap: only the value reads remain
-        while sem.value() < 10:
-            sem.post()
-    per_call("  10 semaphore values read, none below the cap", lambda: s._sem_array.post_below(
-        10, s._wpid, os.getpid()))
-    per_call("  same with sem_getvalue through ctypes (ImageStreamIO's way)",
+    per_call("  10 semaphore counts read from memory, none below the cap",
+             lambda: s._sem_array.post_below(10, s._wpid, os.getpid()))
+    per_call("  (the same 10 counts through sem_getvalue, ImageStreamIO's way)",
              lambda: [sem.value() < 10 for sem in s._sems])
-    for sem in s._sems:
-        sem.flush()
-    total_w = write_and_drain - (post_and_drain - post)
-    print(f"  => write() itself ~{total_w:.2f} us")
-    print("Reader.read of a frame already written (out= buffer, no wait):")
+    r = s.reader()
+    mine = r._sem
+    post = per_call("sem_post, nobody waiting", mine.post, setup=mine.flush)
+    print(f"  => write() posting one reader's semaphore ~{at_cap + post:.2f} us")
+    print("Reader.read of frames already in the ring (out= buffer, no wait):")
 
-    def write_read():
-        s.write(frame)
-        mine.trywait()
-        r.read(1.0, out=out)
+    def fill_ring():
+        for _ in range(ring - 1):
+            s.write(frame)
+        mine.flush()
 
-    total_r = per_call("write() + sem_trywait + read()", write_read) - write_and_drain
+    per_call("read()", lambda: r.read(1.0, out=out), n=ring - 1, setup=fill_ring)
     per_call("  seqlock read of the head (write flag, cnt0, CBcycle, CBindex)", s._head)
     head = s._head()
     per_call("  _copy_slot: 16 KB copy, metadata, seqlock check, FrameInfo",
-             lambda: s._copy_slot(r._next - 1, out, head))
+             lambda: s._copy_slot(head[0], out, head))
     per_call("  one 16 KB copy", lambda: out.__setitem__(Ellipsis, s._data))
     per_call("  FrameInfo()", lambda: FrameInfo(1, 2, 3))
-    print(f"  => read() itself ~{total_r:.2f} us")
-    mine.post()
-    per_call("sem_timedwait on a posted semaphore (no sleep) + sem_post",
-             lambda: (mine.post(), mine.wait(1.0)))
+    pair = per_call("sem_post + sem_timedwait on it (no sleep)",
+                    lambda: (mine.post(), mine.wait(1.0)))
+    print(f"  => sem_timedwait returning at once ~{pair - post:.2f} us")
     r.close()
     s.close()
     os.unlink(s.path)
@@ -315,7 +311,7 @@ def main():
           f"semaphore counts read from memory: {semaphore.VALUE_WORD_IS_COUNT}; {load()}")
     with threadpool_limits(limits=1):
         if "calls" not in skip:
-            print("\nper-call costs, one process, min over 7 runs of 20000 calls "
+            print("\nper-call costs, one process, median over 300 rounds of 100 calls "
                   f"({load()}):")
             breakdown()
         if "latency" not in skip:
