@@ -111,9 +111,31 @@ def breakdown():
     pair = per_call("sem_post + sem_timedwait on it (no sleep)",
                     lambda: (mine.post(), mine.wait(1.0)))
     print(f"  => sem_timedwait returning at once ~{pair - post:.2f} us")
+    print("the same calls one at a time right after a 1 ms sleep (what a paced writer or a "
+          "woken reader pays):")
+    r._next = s._head()[0] + 1
+    cold("write(), nothing to post", lambda: s.write(frame))
+    cold("sem_post, nobody waiting", mine.post)
+    cold("read() of a frame written just before the sleep",
+         lambda: r.read(1.0, out=out), before=lambda: s.write(frame))
+    cold("an empty Python call", lambda: None)
+    cold("time.clock_gettime_ns()", lambda: time.clock_gettime_ns(time.CLOCK_REALTIME))
     r.close()
     s.close()
     os.unlink(s.path)
+
+
+def cold(label: str, fn, samples: int = 1000, before=None) -> None:
+    """Median cost (us) of one ``fn()`` timed right after a 1 ms sleep, printed."""
+    took = []
+    for _ in range(samples):
+        if before is not None:
+            before()
+        time.sleep(0.001)
+        t0 = time.perf_counter_ns()
+        fn()
+        took.append(time.perf_counter_ns() - t0)
+    print(f"  {label:<66} {np.median(took) / 1e3:6.2f} us")
 
 
 # ---------------------------------------------------------------- 2. latency
