@@ -1,7 +1,7 @@
 """Solvers of the accumulated regression: PL (per pixel), AL (pixel average) and joint.
 
 All three start from the per-pixel augmented normal matrices ``M_p = [H_p, y_p]^H [H_p, y_p]``
-(one double-precision SYRK/HERK per pixel over the stored rows), after scaling every column of H
+(double-precision ``W^T W`` products over blocks of pixels of the stored rows), after scaling every column of H
 to unit rms over the whole batch (equilibration; the joint normal matrix is the sum over pixels of
 the planet-eliminated M_p).
 
@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import get_blas_funcs, get_lapack_funcs
+from scipy.linalg import get_lapack_funcs
 
 from rtfa.regression import RegressionForm
 
@@ -82,30 +82,26 @@ def _normal_matrices(rows: np.ndarray, y: np.ndarray, scale: np.ndarray, root_we
     """Per-pixel augmented normal matrices M_p = W_p^H W_p, W_p = [H_p / scale, y_p] (rows weighted
     by ``root_weights`` (P, T) if given), as (P, U+1, U+1) in double precision.
 
-    ``rows`` (P, T, U) may be any view (the accumulator's is pixel-last in memory): it is copied
-    to pixel-major order a block of ``PIXEL_BLOCK`` pixels at a time (whole cache lines), then
-    each pixel's (T, U+1) block, in cache, gets one SYRK/HERK: half the work of a general
-    product and no (P, T, U) double-precision copy.
+    ``rows`` (P, T, U) may be any view (the accumulator's is pixel-last in memory): blocks of
+    ``PIXEL_BLOCK`` pixels are gathered into one double-precision (B, T, U+1) work array (whole
+    cache lines, in cache) and multiplied by one batched ``W^T @ W`` (numpy runs SYRK for a real
+    array times its own transpose, and releases the GIL: a solve in a background thread does not
+    hold up ``add``). No (P, T, U) double-precision copy is made.
     """
     n_pix, frames, u = rows.shape
     dtype = np.result_type(rows.dtype, np.float64)
-    work = np.empty((frames, u + 1), dtype)
-    block = np.empty((min(PIXEL_BLOCK, n_pix), frames, u), rows.dtype)
+    work = np.empty((min(PIXEL_BLOCK, n_pix), frames, u + 1), dtype)
     inverse = 1.0 / scale
-    herk = get_blas_funcs("herk" if np.iscomplexobj(work) else "syrk", (work,))
     out = np.empty((n_pix, u + 1, u + 1), dtype)
     for start in range(0, n_pix, PIXEL_BLOCK):
         stop = min(start + PIXEL_BLOCK, n_pix)
-        np.copyto(block[: stop - start], rows[start:stop])
-        for p in range(start, stop):
-            np.multiply(block[p - start], inverse, out=work[:, :u])
-            work[:, u] = y[p]
-            if root_weights is not None:
-                work *= root_weights[p][:, None]
-            # work.T is Fortran-ordered (no copy); trans=0 gives the upper triangle of conj(W^H W).
-            upper = herk(1.0, work.T, trans=0, lower=0)
-            np.add(np.conj(upper), upper.T, out=out[p])
-            out[p].flat[:: u + 2] = np.real(upper.diagonal())
+        block = work[: stop - start]
+        np.multiply(rows[start:stop], inverse, out=block[..., :u])
+        block[..., u] = y[start:stop]
+        if root_weights is not None:
+            block *= root_weights[start:stop, :, None]
+        left = np.conj(block) if np.iscomplexobj(block) else block
+        np.matmul(left.transpose(0, 2, 1), block, out=out[start:stop])
     return out
 
 
