@@ -1,7 +1,11 @@
 """CURVE: unauthenticated clients get nothing, authorised ones get replies; public binds need
-keys. sd_notify: READY/STATUS/WATCHDOG datagrams on a real AF_UNIX socket."""
+keys; a real service bound to 0.0.0.0 with the [network] keys of its config. sd_notify:
+READY/STATUS/WATCHDOG datagrams on a real AF_UNIX socket, also from a real service."""
 import os
+import signal
 import socket
+import subprocess
+import sys
 import time
 import uuid
 
@@ -168,3 +172,89 @@ def test_watchdog_interval(monkeypatch):
     monkeypatch.setenv("WATCHDOG_PID", str(os.getpid()))
     monkeypatch.setenv("WATCHDOG_USEC", "soon")
     assert sdnotify.watchdog_interval() is None
+
+
+# ------------------------------------------------------------------------------ real services
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _service(name, tmp_path, overrides, env=None):
+    """``rtfa service NAME`` with private directories and ``overrides``; its log path."""
+    shm = tmp_path / "shm"
+    shm.mkdir(exist_ok=True)
+    sets = [f'streams.dir="{shm}"', f'run.run_dir="{tmp_path / "run"}"',
+            f'run.state_dir="{tmp_path / "state"}"', *overrides]
+    log = tmp_path / f"{name}.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "service", name,
+                                 *[a for s in sets for a in ("--set", s)]], stdout=out,
+                                stderr=out, env={**os.environ, "MILK_SHM_DIR": str(shm),
+                                                 **(env or {})})
+    return proc, log
+
+
+def _stop(proc):
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise
+
+
+@needs_curve
+def test_a_service_on_a_public_address_serves_only_keyed_clients(keys, tmp_path):
+    """dm-sink bound to 0.0.0.0 with [network] CURVE keys from its config."""
+    server_keys, client_keys, intruder_keys = keys
+    tel, ctl = _free_port(), _free_port()
+    proc, log = _service("dm-sink", tmp_path, [
+        f'dm_sink.telemetry="tcp://0.0.0.0:{tel}"', f'dm_sink.control="tcp://0.0.0.0:{ctl}"',
+        f'network.curve_secret_key_file="{server_keys.secret_key_file}"',
+        f'network.curve_authorized_clients_dir="{server_keys.authorized_clients_dir}"'])
+    friend = TelemetrySubscriber(f"tcp://127.0.0.1:{tel}", curve=client_keys)
+    plain = TelemetrySubscriber(f"tcp://127.0.0.1:{tel}")
+    intruder = TelemetrySubscriber(f"tcp://127.0.0.1:{tel}", curve=intruder_keys)
+    try:
+        got = friend.recv(30.0)
+        assert got is not None and got["service"] == "dm-sink", log.read_text()
+        assert plain.recv(1.0) is None and intruder.recv(0.2) is None
+        for who in (None, intruder_keys):
+            with ControlClient(f"tcp://127.0.0.1:{ctl}", timeout=0.5, curve=who) as stranger:
+                with pytest.raises(TimeoutError):
+                    stranger.request("zero")
+        with ControlClient(f"tcp://127.0.0.1:{ctl}", timeout=5, curve=client_keys) as keyed:
+            reply = keyed.request("status")
+        assert reply["ok"] and reply["state"]["state"] == "OPERATING"
+        assert reply["state"]["trips"] == 0                      # the strangers tripped nothing
+    finally:
+        for s in (friend, plain, intruder):
+            s.close()
+        assert _stop(proc) == 0
+
+
+def test_a_service_tells_systemd_ready_status_and_watchdog(notify_socket, tmp_path):
+    """sim-camera with no inputs: READY=1 while NOTCONNECTED (serving, waiting for its
+    streams), WATCHDOG=1 every half WatchdogSec, STOPPING=1 on SIGTERM."""
+    proc, log = _service("sim-camera", tmp_path, [],
+                         env={"WATCHDOG_USEC": "1000000"})     # NOTIFY_SOCKET from the fixture
+
+    def datagrams(until, timeout):
+        got, deadline = [], time.monotonic() + timeout
+        while not until(got) and time.monotonic() < deadline:
+            try:
+                got.append(notify_socket.recv(4096).decode())
+            except TimeoutError:
+                pass
+        return got
+
+    try:
+        got = datagrams(lambda g: g.count("WATCHDOG=1") >= 4, 30)
+    finally:
+        code = _stop(proc)
+    assert got[:2] == ["STATUS=INITIALIZED", "READY=1\nSTATUS=NOTCONNECTED"], log.read_text()
+    assert got.count("WATCHDOG=1") == 4                   # every 0.5 s, not only at start
+    assert code == 0 and "STOPPING=1" in datagrams(lambda g: "STOPPING=1" in g, 5)
