@@ -298,7 +298,7 @@ class Service:
         self._next_publish = now + self._publish_period
         payload = {"service": self.name, "instance": self.instance, "pid": os.getpid(),
                    "state": int(self.state), "state_name": self.state.name,
-                   "time": time.time(), **self.status()}
+                   "time": time.time(), "cpu_s": time.process_time(), **self.status()}
         write_json_atomic(status_path(self.run_dir, self.instance), payload)
         if self.telemetry is not None:
             self._publish_telemetry(force)
@@ -390,6 +390,42 @@ def limit_threads(config) -> None:
     threadpool_limits(config.run.blas_threads)
 
 
+def realtime(config, log: Logger) -> None:
+    """Run this process SCHED_FIFO at ``run.rt_priority`` (its threads inherit it), as MagAO-X
+    apps do; a refusal (no CAP_SYS_NICE / RLIMIT_RTPRIO) is a warning, not a failure."""
+    priority = config.run.rt_priority
+    if not priority:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        log.warning(f"run.rt_priority = {priority}: SCHED_FIFO refused ({exc}); normal "
+                    "scheduling")
+    else:
+        log.notice(f"SCHED_FIFO priority {priority}")
+
+
+def normal_priority() -> None:
+    """Put the calling thread back to SCHED_OTHER (heavy work, e.g. a solve, must never
+    preempt a real-time frame loop)."""
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def background_priority() -> None:
+    """The calling thread one SCHED_FIFO level below a real-time frame loop (else SCHED_OTHER).
+
+    A frame loop's helper thread (handing a batch to the solver, saving state) is light, but it
+    shares the frame loop's GIL: at SCHED_OTHER, ordinary processes could deschedule it while it
+    holds the GIL and so stall the loop (priority inversion); one level below, it never
+    preempts the loop and is never preempted by ordinary work."""
+    if os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority > 1:
+        os.sched_setscheduler(0, os.SCHED_FIFO,
+                              os.sched_param(os.sched_getparam(0).sched_priority - 1))
+    else:
+        normal_priority()
+
+
 def service_argument_parser(prog: str):
     """The options every service takes: --config, --set, -n."""
     import argparse
@@ -419,6 +455,7 @@ def run_service(cls, config_path, overrides, instance) -> int:
     if config.streams.dir:
         os.environ["MILK_SHM_DIR"] = config.streams.dir
     limit_threads(config)
+    realtime(config, log)
     try:
         service = cls(config, instance)
     except (ValueError, OSError) as exc:

@@ -62,6 +62,10 @@ class RunConfig:
     state_dir: str = setting("", help="saved state; '' = ~/.local/state/rtfa/<instance>")
     publish_hz: float = setting(10.0, min=0.1, max=1000.0, help="status/telemetry publish rate")
     blas_threads: int = setting(1, min=1, max=256, help="BLAS threads per service process")
+    rt_priority: int = setting(0, min=0, max=99,
+                               help="SCHED_FIFO priority of each service's frame loop (0 = normal "
+                                    "scheduling); the worker's solver process stays at normal "
+                                    "priority")
 
 
 @dataclass(frozen=True)
@@ -146,6 +150,9 @@ class WorkerConfig:
                                         help="open when an estimate's rms over the pupil "
                                              "exceeds this, rad (0 = off)")
     exit_policy: Literal["hold", "zero"] = setting("hold", help="DM channel on exit")
+    solver: Literal["process", "thread"] = setting(
+        "process", help="where solves run: a child process (never holds the frame loop's GIL) "
+                        "or a thread of the worker")
     restore_state: bool = setting(True, help="restore the saved integrator/estimate on start")
     control: str = setting("", help="ZeroMQ REP control endpoint, e.g. tcp://127.0.0.1:7714 "
                                     "('' = none)")

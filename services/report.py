@@ -44,17 +44,27 @@ class TruthNCPA:
         return float(values.max() - values.min())
 
 
-def summarise(config, dm_history, statuses: dict, elapsed_s: float, frames: int) -> dict:
+def summarise(config, dm_history, statuses: dict, elapsed_s: float, frames: int,
+              cpu_start: dict | None = None) -> dict:
     """The summary.json content.
 
     dm_history : list of (frame number, combined DM command) in time order, the first being the
         DM before the loop's first update.
     statuses : the final status of each service (``rtfa status --json`` rows).
+    cpu_start : each service's status when the run started: the summary's ``cpu_fraction`` is
+        then its CPU time (``cpu_s``; the worker's solver process ``solver_cpu_s``, as
+        "rtfa-solver") during the run over ``elapsed_s`` (1.0 = one core).
     """
     truth = TruthNCPA(config)
     first, last = truth.residual(dm_history[0][1]), truth.residual(dm_history[-1][1])
     worker, camera, wfs = (statuses.get(n, {}) for n in ("rtfa-worker", "sim-camera", "sim-wfs"))
     var0, var1 = truth.variance(first), truth.variance(last)
+    cpu = {}
+    for name, status in statuses.items():
+        for key, label in (("cpu_s", name), ("solver_cpu_s", "rtfa-solver")):
+            start = (cpu_start or {}).get(name, {}).get(key)
+            if status.get(key) is not None and start is not None and elapsed_s > 0:
+                cpu[label] = (status[key] - start) / elapsed_s
     return {
         "frames": frames,
         "frames_written": wfs.get("frames"),
@@ -73,6 +83,7 @@ def summarise(config, dm_history, statuses: dict, elapsed_s: float, frames: int)
         "ncpa_pv_final": truth.pv(last),
         "worker_latency_p50_us": worker.get("latency_p50_us"),
         "worker_latency_p99_us": worker.get("latency_p99_us"),
+        "cpu_fraction": cpu,
         "variance_history": [[int(n), truth.variance(truth.residual(c))] for n, c in dm_history],
         "config": {"model": config.algorithm.model, "method": config.algorithm.method,
                    "batch_frames": config.algorithm.batch_frames, "gain": config.algorithm.gain,

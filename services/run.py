@@ -3,7 +3,9 @@ progress, write the report, bring everything down.
 
 Everything the job creates lives in a private temporary directory (streams unless the config
 names a stream directory, PID/status files, saved state) removed at the end, also on Ctrl-C or
-SIGTERM; the services are stopped in every case.
+SIGTERM; the services are stopped in every case. That directory is on tmpfs (``/dev/shm``) when
+there is one, as milk's ``/milk/shm``: streams on a disk file system are written back by the
+kernel, and replacing a status file there costs ~0.2-1.5 ms in the services' frame loops.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from .report import summarise, write_report
 from .supervisor import Supervisor
 
 STALL_TIMEOUT_S = 60.0
+TMPFS = "/dev/shm"
 PROGRESS_PERIOD_S = 1.0
 
 
@@ -76,6 +79,12 @@ def _private_overrides(config, root: str, frames: int) -> list[str]:
             f'run.state_dir="{os.path.join(root, "state")}"', f"sim_wfs.frames={frames}"]
 
 
+def private_root() -> str:
+    """A new private directory for one job: under /dev/shm (tmpfs) when writable, else $TMPDIR."""
+    where = TMPFS if os.path.isdir(TMPFS) and os.access(TMPFS, os.W_OK) else None
+    return tempfile.mkdtemp(prefix="rtfa-run-", dir=where)
+
+
 def _raise_interrupt(*_args):
     raise KeyboardInterrupt
 
@@ -86,7 +95,7 @@ def run_job(config_path, overrides, frames: int, out_dir: str, quiet: bool = Fal
         print(f"rtfa run: --frames must be >= 1, got {frames}", file=sys.stderr)
         return 2
     say = (lambda *a: None) if quiet else (lambda msg: print(msg, flush=True))
-    root = tempfile.mkdtemp(prefix="rtfa-run-")
+    root = private_root()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     supervisor = recorder = None
     try:
@@ -99,6 +108,8 @@ def run_job(config_path, overrides, frames: int, out_dir: str, quiet: bool = Fal
         started = time.monotonic()
         supervisor.connect()
         recorder = Recorder(config)
+        cpu_start = {n: read_status(run_dir_of(config), n) or {}
+                     for n in config.supervisor.services}
         say(f"rtfa run: bench up in {time.monotonic() - started:.1f} s; running {frames} frames")
         clock = time.monotonic()
         _follow(supervisor, recorder, frames, say)
@@ -106,7 +117,7 @@ def run_job(config_path, overrides, frames: int, out_dir: str, quiet: bool = Fal
         recorder.finish()
         supervisor.shutdown()
         statuses = {n: read_status(run_dir_of(config), n) or {} for n in config.supervisor.services}
-        summary = summarise(config, recorder.history, statuses, elapsed, frames)
+        summary = summarise(config, recorder.history, statuses, elapsed, frames, cpu_start)
         write_report(out_dir, config, summary, recorder.history,
                      [recorder.camera_before, recorder.camera_after])
         say(f"rtfa run: {summary['frames']} frames at {summary['rate_hz'] or 0:.0f} Hz, "

@@ -1,5 +1,11 @@
 """rtfa-worker: pairs camera and WFS frames by number, accumulates y/H, solves every T_c
-frames in a background thread and integrates the estimate into its own DM channel.
+frames in the background and integrates the estimate into its own DM channel.
+
+The solve runs in a child process (``worker.solver = "process"``, :mod:`services.solver`;
+``"thread"`` keeps it in a thread, where it holds the GIL). The frame loop keeps reading while
+it runs; frames read meanwhile are discarded (counted), never queued. With ``run.rt_priority``
+the frame loop is SCHED_FIFO, its background thread one level below, the solver process at
+normal priority.
 
 Streams (names from ``[streams]``): reads ``camera`` and ``wfs``; writes only
 ``<dm><channel>`` (default dm00disp04; 00 and 03 are refused at config load); watches the
@@ -25,6 +31,7 @@ import math
 import os
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
+from functools import partial
 
 import numpy as np
 
@@ -33,10 +40,11 @@ from rtfa.optics import PupilGrid, fourier_mode, zernike_basis
 from simulators.camera import bench_pupil, star_photons_per_frame
 from streams import Stream
 
-from .base import Disconnected, Service, State, state_dir_of
+from .base import Disconnected, Service, State, background_priority, state_dir_of
 from .config import PROGRESS_KEYWORD, AlgorithmConfig, channel_name
 from .control import Setting
 from .dm_sink import dm_command_shape, dm_stats, dm_support
+from .solver import SolverProcess
 from .state import load_state, save_state, state_path
 
 LATENCY_BIN_US = 10
@@ -116,7 +124,10 @@ class Worker(Service):
         self.accumulator = self._new_accumulator()
         self.loop_closed = False
         self._auto_close_done = False
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtfa-solve")
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtfa-solve",
+                                            initializer=background_priority)
+        self._solver = (SolverProcess(config.run.blas_threads)
+                        if config.worker.solver == "process" else None)
         self._solve: Future | None = None
         self._save: Future | None = None
         self._await_channel_cnt = 0     # channel cnt0 of our last write, until the DM shows it
@@ -279,6 +290,8 @@ class Worker(Service):
                              f"{self.model.camera_shape}")
 
     def on_connected(self) -> None:
+        if self._solver is not None:      # spawned from the normal-priority thread
+            self._executor.submit(self._solver.start)
         self.log.notice("inputs connected")
         self.set_state(State.OPERATING if self.loop_closed else State.READY)
 
@@ -404,7 +417,9 @@ class Worker(Service):
                                     self.accumulator.planet)
             self.accumulator.reset()
             self._solve_started = time.monotonic()
-            self._solve = self._executor.submit(snapshot.solve, self.settings["method"])
+            solve = snapshot.solve if self._solver is None else partial(self._solver.solve,
+                                                                        snapshot)
+            self._solve = self._executor.submit(solve, self.settings["method"])
 
     def _dm_settled(self, n: int) -> bool:
         """True once the camera's frame ``n`` was made with our last command."""
@@ -535,6 +550,7 @@ class Worker(Service):
         return {**self.counters, "loop_state": "closed" if self.loop_closed else "open",
                 "frame": self.last_frame, "restored": self.restored,
                 "accumulated": self.accumulator.frames, "solve_ms": self.solve_ms, **self.settings,
+                "solver_cpu_s": None if self._solver is None else self._solver.cpu_s,
                 "latency_p50_us": self.latency.percentile_us(50),
                 "latency_p99_us": self.latency.percentile_us(99),
                 "estimate_coefficients": [float(c) for c in self.last_coefficients]}
@@ -577,6 +593,8 @@ class Worker(Service):
 
     def shutdown(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
+        if self._solver is not None:
+            self._solver.close()
         if self.channel is not None:
             self.save_state()
             self.log.notice(f"state saved to {self.state_file}")

@@ -73,3 +73,50 @@ def test_service_stops_cleanly_within_two_seconds(deployment, sig):
     assert time.monotonic() - t0 < 2.0
     assert read_status(str(deployment.run), "dm-sink")["state_name"] == "SHUTDOWN"
     assert lock_holder(str(deployment.run), "dm-sink") is None
+
+
+def _fifo_allowed():
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+def test_rt_priority_makes_the_service_fifo(deployment):
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO is not permitted here")
+    proc = deployment.start("services.dm_sink", "--set", "run.rt_priority=10")
+    deployment.wait("dm-sink", lambda s: s["state"] == State.OPERATING, what="OPERATING")
+    assert os.sched_getscheduler(proc.pid) == os.SCHED_FIFO
+    assert os.sched_getparam(proc.pid).sched_priority == 10
+
+
+def test_background_work_of_a_fifo_loop_runs_below_it_and_solves_at_normal_priority():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from services.base import background_priority
+    from services.solver import SolverProcess
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO is not permitted here")
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))   # this thread: a frame loop
+    solver = SolverProcess()
+    try:
+        with ThreadPoolExecutor(1, initializer=background_priority) as pool:
+            policy = pool.submit(lambda: (os.sched_getscheduler(0),
+                                          os.sched_getparam(0).sched_priority)).result()
+        assert policy == (os.SCHED_FIFO, 4)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        with ThreadPoolExecutor(1, initializer=background_priority) as pool:
+            assert pool.submit(os.sched_getscheduler, 0).result() == os.SCHED_OTHER
+        solver.start()
+        deadline = time.monotonic() + 30
+        while os.sched_getscheduler(solver.pid) != os.SCHED_OTHER:   # set as the child starts
+            assert time.monotonic() < deadline, "the solver child stayed SCHED_FIFO"
+            time.sleep(0.05)
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        solver.close()
