@@ -22,7 +22,7 @@ def _check_real_map(name: str, value, shape) -> np.ndarray:
     arr = np.asarray(value)
     if arr.shape != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
-    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+    if arr.dtype.kind not in "fiu":  # float, signed or unsigned integer
         raise TypeError(f"{name} must be a real numeric array (float or integer), got dtype {arr.dtype}")
     return arr
 
@@ -160,7 +160,6 @@ class Accumulator:
         self._y = np.zeros((self.max_frames, n_pix), np.float32)
         self._model_intensity = np.zeros((self.max_frames, n_pix), np.float32)
         self._scratch = self.form.allocate(n_pix)
-        self._region = np.empty((model.region_size, model.region_size))
         self.frames = 0
         self.rejected = 0
 
@@ -189,8 +188,9 @@ class Accumulator:
         intensity = self._model_intensity[t]
         np.multiply(e0.real, e0.real, out=intensity)
         intensity += e0.imag * e0.imag
-        np.copyto(self._region, image[self.model.region])
-        np.subtract(self._region.reshape(-1), intensity, out=self._y[t], casting="same_kind")
+        size = self.model.region_size
+        np.subtract(image[self.model.region], intensity.reshape(size, size), out=self._y[t].reshape(size, size),
+                    casting="same_kind")
         self.form.fill(fields, self._rows[t], self._scratch)
         self.frames = t + 1
         return True
