@@ -137,20 +137,18 @@ def _residual_ms(aug_gram: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.maximum(np.real(yy) - 2 * np.real(np.sum(np.conj(x) * r, axis=-1)) + quad, 0.0)
 
 
-def _solve_joint(normals: np.ndarray, planet: int | None):
+def _solve_joint(normals: np.ndarray, planet: bool):
     """Common x with one u^2 per pixel eliminated: each pixel's augmented normal matrix is
     Schur-reduced on its planet column (the same as projecting that column out of its rows and
     y), the reduced matrices are summed over pixels, and ONE system n_unknowns - 1 wide is solved.
-    The planet column, when there is one, is column 0 (``RegressionForm``).
+    ``planet``: x has a planet column, which ``RegressionForm`` puts first (column 0).
 
     Returns (x per pixel (P, U) in equilibrated units, cond, sum of squared residuals).
     """
     n_pix, size, _ = normals.shape
-    if planet is None:
+    if not planet:
         normal = normals.sum(axis=0)
     else:
-        if planet != 0:
-            raise ValueError(f"the planet column must be column 0, got {planet}")
         column = normals[:, 1:, 0]  # (P, Uc + 1): <w_j, p> for the common columns and y
         pp = np.real(normals[:, 0, 0])
         proj = np.conj(column) / np.where(pp > 0, pp, np.inf)[:, None]  # <p, w_j> / <p, p>
@@ -161,7 +159,7 @@ def _solve_joint(normals: np.ndarray, planet: int | None):
     x_common = _ridge_solve(gram[None], rhs[None])[0][0]
     cond = float(np.sqrt(max(eig[-1], 0.0) / eig[0])) if eig[0] > 0 else float("inf")
     x = np.zeros((n_pix, size - 1), dtype=np.result_type(normal.dtype, x_common.dtype))
-    if planet is None:
+    if not planet:
         x[:] = x_common
     else:
         x[:, 1:] = x_common
@@ -210,7 +208,7 @@ def solve_rows(form: RegressionForm, rows: np.ndarray, y: np.ndarray, model_inte
     def run(root_weights):
         aug = _normal_matrices(rows, y, scale, root_weights)
         if method == "joint":
-            return _solve_joint(aug, form.planet_column)
+            return _solve_joint(aug, form.planet)
         x, cond = _ridge_solve(aug[:, :n_unk, :n_unk], aug[:, :n_unk, n_unk])
         return x, float(cond.max()), _residual_ms(aug, x).sum()
 
