@@ -8,7 +8,8 @@ CLI-ish string ``"set gain 0.5"`` (split on whitespace; values are parsed by the
 ``status``                 the state, nothing changes
 ``loop open|close``        open or close the loop
 ``set KEY VALUE``          KEY one of the target's ``settable`` (worker: gain, leak, tc,
-                           method, model), VALUE checked against its type and range/choices
+                           method, model; dm-sink: saturation_fraction, saturation_frames),
+                           VALUE checked against its type and range/choices
 ``zero``                   zero the target's command (its DM channel, integrator)
 ``save``                   save the state that survives a restart
 ``shutdown``               stop the service (the reply is sent first)

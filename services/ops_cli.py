@@ -56,8 +56,9 @@ def add_commands(subparsers) -> None:
 
     ctl = subparsers.add_parser("ctl", help="send a control request to a service",
                                 description="commands: status | loop open|close | set KEY "
-                                            "VALUE (gain, leak, tc, method, model) | zero | "
-                                            "save | shutdown")
+                                            "VALUE (worker: gain, leak, tc, method, model; "
+                                            "dm-sink: saturation_fraction, saturation_frames) "
+                                            "| zero | save | shutdown")
     ctl.add_argument("--service", default="worker",
                      help="worker (rtfa-worker) or dm-sink (default worker)")
     _endpoint_options(ctl)

@@ -2,7 +2,6 @@
 keys; a real service bound to 0.0.0.0 with the [network] keys of its config. sd_notify:
 READY/STATUS/WATCHDOG datagrams on a real AF_UNIX socket, also from a real service."""
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import zmq.auth
 
 from services import sdnotify
 from services.control import ControlClient, ControlServer
+from services.supervisor import stop_processes
 from services.telemetry import (CurveConfig, TelemetryPublisher, TelemetrySubscriber,
                                 is_local_address)
 
@@ -197,13 +197,9 @@ def _service(name, tmp_path, overrides, env=None):
 
 
 def _stop(proc):
-    proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        raise
+    """SIGTERM (SIGKILL after the supervisor's grace period); the exit code."""
+    stop_processes([proc])
+    return proc.returncode
 
 
 @needs_curve
