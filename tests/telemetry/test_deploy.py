@@ -229,10 +229,11 @@ def test_tmux_launcher_shows_a_crashed_service(launcher):
     status = wait_status(launcher.run_dir, "dm-sink", lambda s: s["state"] == State.OPERATING)
     os.kill(status["pid"], signal.SIGKILL)
     deadline = time.monotonic() + 10
-    while "exited" not in (shown := launcher("status", "dm-sink")).stdout:
-        assert time.monotonic() < deadline, shown.stdout
-        time.sleep(0.2)
-    assert shown.returncode == 3                       # the session stays, showing the crash
+    while os.path.exists(f"/proc/{status['pid']}"):  # until its shell has reaped it
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    shown = launcher("status", "dm-sink")
+    assert shown.returncode == 3 and "dm-sink      exited" in shown.stdout   # session kept
     assert "dm-sink: started" in launcher("start", "dm-sink").stdout     # retyped in place
     wait_status(launcher.run_dir, "dm-sink", lambda s: s["pid"] != status["pid"] and
                 s["state"] == State.OPERATING)
