@@ -40,7 +40,8 @@ from rtfa.optics import PupilGrid, fourier_mode, zernike_basis
 from simulators.camera import bench_pupil, star_photons_per_frame
 from streams import Stream
 
-from .base import Disconnected, Service, State, background_priority, state_dir_of
+from .base import (Disconnected, Service, State, background_priority, normal_priority,
+                   state_dir_of)
 from .config import PROGRESS_KEYWORD, AlgorithmConfig, channel_name
 from .control import Setting
 from .dm_sink import dm_command_shape, dm_stats, dm_support
@@ -124,10 +125,16 @@ class Worker(Service):
         self.accumulator = self._new_accumulator()
         self.loop_closed = False
         self._auto_close_done = False
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtfa-solve",
+        # light background work (a batch to the solver, state saves) one FIFO level below the
+        # frame loop; a solve in a thread runs at normal priority in a pool of its own
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtfa-background",
                                             initializer=background_priority)
-        self._solver = (SolverProcess(config.run.blas_threads)
-                        if config.worker.solver == "process" else None)
+        if config.worker.solver == "process":
+            self._solver, self._solve_pool = SolverProcess(config.run.blas_threads), self._executor
+        else:
+            self._solver = None
+            self._solve_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtfa-solve",
+                                                  initializer=normal_priority)
         self._solve: Future | None = None
         self._save: Future | None = None
         self._await_channel_cnt = 0     # channel cnt0 of our last write, until the DM shows it
@@ -419,7 +426,7 @@ class Worker(Service):
             self._solve_started = time.monotonic()
             solve = snapshot.solve if self._solver is None else partial(self._solver.solve,
                                                                         snapshot)
-            self._solve = self._executor.submit(solve, self.settings["method"])
+            self._solve = self._solve_pool.submit(solve, self.settings["method"])
 
     def _dm_settled(self, n: int) -> bool:
         """True once the camera's frame ``n`` was made with our last command."""
@@ -592,6 +599,7 @@ class Worker(Service):
         }
 
     def shutdown(self) -> None:
+        self._solve_pool.shutdown(wait=True, cancel_futures=True)
         self._executor.shutdown(wait=True, cancel_futures=True)
         if self._solver is not None:
             self._solver.close()

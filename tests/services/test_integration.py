@@ -16,18 +16,10 @@ from services.config import bench_config, load
 from simulators.camera import ScienceCamera
 from services.state import load_state, state_path
 from streams import Stream
+from streams.stream import pid_alive
 
 pytestmark = pytest.mark.integration
 READY = (State.READY, State.OPERATING)
-
-
-def _pid_alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
 
 
 def _free_port():
@@ -63,7 +55,7 @@ def test_rtfa_run_default_config_reduces_ncpa_100x_without_drops(tmp_path):
     shm = re.search(r"streams in (\S+)\)", proc.stdout).group(1)
     assert not os.path.exists(shm)                                  # shared memory cleaned
     pids = [int(p) for p in re.findall(r"\(PID (\d+)\)", proc.stderr)]
-    assert len(pids) == 4 and not any(_pid_alive(p) for p in pids)  # no process left behind
+    assert len(pids) == 4 and not any(pid_alive(p) for p in pids)  # no process left behind
 
 
 @pytest.mark.timeout(120)
@@ -88,7 +80,7 @@ def test_camera_sigkill_opens_loop_then_supervisor_restarts_it(deployment):
     supervisor.send_signal(signal.SIGTERM)
     assert supervisor.wait(15) == 0
     for name in ("dm-sink", "sim-wfs", "sim-camera", "rtfa-worker"):
-        assert not _pid_alive(deployment.status(name)["pid"])
+        assert not pid_alive(deployment.status(name)["pid"])
 
 
 @pytest.mark.timeout(150)

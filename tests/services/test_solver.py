@@ -15,6 +15,7 @@ from services.solver import SolveError, SolverProcess, pack, unpack
 from services.worker import instrument_model, search_basis
 from simulators.bench import WavefrontSource
 from simulators.camera import ScienceCamera
+from streams.stream import pid_alive
 
 
 @pytest.fixture(scope="module")
@@ -36,15 +37,6 @@ def solver():
     s.close()
 
 
-def _alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
-
-
 def test_pack_keeps_views_strides_and_offsets():
     base = np.arange(4 * 5 * 6 * 700, dtype=np.float32).reshape(4, 5, 6 * 700)
     obj = SimpleNamespace(view=base[1:].transpose(2, 0, 1), small=np.arange(3), tag="x",
@@ -62,7 +54,7 @@ def test_pack_keeps_views_strides_and_offsets():
 def test_child_solve_equals_the_in_process_solve(snapshot, solver, method):
     here = snapshot.solve(method)
     there = solver.solve(snapshot, method)
-    assert solver.pid != os.getpid() and _alive(solver.pid)
+    assert solver.pid != os.getpid() and pid_alive(solver.pid)
     np.testing.assert_array_equal(there.coefficients, here.coefficients)
     np.testing.assert_array_equal(there.phase, here.phase)
     assert there.residual_rms == here.residual_rms and there.method == method
@@ -78,7 +70,7 @@ def test_close_stops_the_child(solver, snapshot):
     solver.solve(snapshot, "AL")
     pid = solver.pid
     solver.close()
-    assert not _alive(pid) and solver.pid is None
+    assert not pid_alive(pid) and solver.pid is None
 
 
 @pytest.mark.integration
@@ -91,6 +83,6 @@ def test_the_child_exits_when_its_worker_is_killed():
                           timeout=50)
     pid = int(proc.stdout.split()[0])
     deadline = time.monotonic() + 20
-    while _alive(pid) and time.monotonic() < deadline:
+    while pid_alive(pid) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not _alive(pid)
+    assert not pid_alive(pid)

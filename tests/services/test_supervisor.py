@@ -15,6 +15,7 @@ from services.config import load
 from services.report import TruthNCPA
 from services.supervisor import Supervisor
 from streams import Stream
+from streams.stream import pid_alive
 
 pytestmark = pytest.mark.integration
 SERVICES = ("dm-sink", "sim-wfs", "sim-camera", "rtfa-worker")
@@ -25,15 +26,6 @@ def _rtfa(deployment, *args, timeout=60):
     return subprocess.run([sys.executable, "-m", "services.cli", *args, *deployment.args()],
                           capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, "MILK_SHM_DIR": str(deployment.shm)})
-
-
-def _alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
 
 
 @pytest.mark.timeout(150)
@@ -77,7 +69,7 @@ def test_up_status_down_with_an_actuator_dm(deployment):
     down = _rtfa(deployment, "down")
     assert down.returncode == 0 and "stopped supervisor" in down.stdout
     assert up.wait(15) == 0
-    assert not any(_alive(pid) for pid in pids.values())
+    assert not any(pid_alive(pid) for pid in pids.values())
     rows = json.loads(_rtfa(deployment, "status", "--json").stdout)
     assert not any(row["running"] for row in rows.values())
     assert rows["rtfa-worker"]["state_name"] in ("SHUTDOWN", "STOPPED")

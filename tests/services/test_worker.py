@@ -177,8 +177,9 @@ def test_settings_change_while_running(bench_factory):
     assert worker.settings["gain"] == 0.0 and worker.settings["method"] == "joint"
 
 
-def test_a_solve_never_stalls_frame_intake(bench_factory):
-    bench = bench_factory()
+@pytest.mark.parametrize("solver", ["process", "thread"])
+def test_a_solve_never_stalls_frame_intake(bench_factory, solver):
+    bench = bench_factory(f'worker.solver="{solver}"')
     worker = bench.worker
     worker.control_loop("close")
     bench.until(lambda: worker._solve is not None)
@@ -187,6 +188,7 @@ def test_a_solve_never_stalls_frame_intake(bench_factory):
     assert worker.counters["frames"] > read             # ... while frames kept being read
     assert worker.counters["discarded"] > 0             # (taken while it ran, never queued)
     assert worker.counters["dropped"] == 0
+    bench.until(lambda: worker.counters["updates"] >= 1)
 
 
 def test_sustained_dm_saturation_opens_the_loop(bench_factory, capsys):
