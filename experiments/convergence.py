@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from experiments import figures, setups
 from experiments.executor import Task
-from experiments.metrics import CONVERGENCE_BAND, CONVERGENCE_TAIL, convergence_point
+from experiments.metrics import CONVERGENCE_BAND, CONVERGENCE_TAIL, REDUCTION_FACTOR, convergence_point, reduction_point
 from experiments.registry import Experiment, Outcome, Row
 from experiments.report import fmt
 from experiments.tasks import run_estimate_curve
@@ -63,9 +63,12 @@ def summarize(params, results, folder):
         methods = {}
         for method, variance in run["variance"].items():
             converged, floor = convergence_point(run["exposures"], variance, reference=run["variance_ncpa"])
-            methods[method] = {"variance": variance, "converged_at": converged, "floor": floor}
+            removed = reduction_point(run["exposures"], variance, run["variance_ncpa"])
+            methods[method] = {"variance": variance, "converged_at": converged, "floor": floor,
+                               "removed_99_at": removed}
         sweeps[sweep].append({"label": label, "search_functions": len(zernikes), "target_strehl": strehl,
-                              "mean_strehl": run["strehl"], "variance_ncpa": run["variance_ncpa"], "exposures": run["exposures"], "methods": methods})
+                              "mean_strehl": run["strehl"], "variance_ncpa": run["variance_ncpa"],
+                              "exposures": run["exposures"], "methods": methods})
     files, rows = [], []
     for sweep, curves in sweeps.items():
         figure, axes = figures.new_figure(1, 3, (4.0, 3.3))
@@ -75,16 +78,17 @@ def summarize(params, results, folder):
         files.append(figures.save(figure, folder / f"{sweep}.png"))
         for c in curves:
             cells = "; ".join(f"{m} {fmt(c['methods'][m]['converged_at'])} / {fmt(c['methods'][m]['floor'])}"
-                              for m in ("PL", "AL", "joint"))
+                              f" / {fmt(c['methods'][m]['removed_99_at'])}" for m in ("PL", "AL", "joint"))
             rows.append(Row(f"{SWEEP_TITLES[sweep]}: {c['label']} (S={c['mean_strehl']:.2f})", cells, PAPER[sweep]))
-    notes = (f"Cells: exposures to convergence / floor (rad²) for PL; AL; joint. Rule: the floor is the median "
+    notes = (f"Cells: exposures to convergence / floor (rad²) / exposures to remove 99% of the NCPA (error variance "
+             f"stays ≤ 1/{REDUCTION_FACTOR:g} of the NCPA's) for PL; AL; joint. Rule: the floor is the median "
              f"variance over the last {CONVERGENCE_TAIL:.0%} of the checkpoints; a curve has converged at the first "
              f"checkpoint after which every checkpoint stays within a factor {CONVERGENCE_BAND:g} of the floor "
              "(— : still outside that band at the last checkpoint, or a floor not below the NCPA's own variance "
              f"divided by {CONVERGENCE_BAND:g}: the estimate has not learnt the NCPA).")
     summary = {"sweeps": sweeps,
                "convergence_rule": {"band": CONVERGENCE_BAND, "tail_fraction": CONVERGENCE_TAIL,
-                                    "definition": notes.split("Rule: ")[1]}}
+                                    "definition": notes.split("Rule: ")[1], "removed_99_factor": REDUCTION_FACTOR}}
     return Outcome(summary, rows, files, notes)
 
 

@@ -3,7 +3,7 @@
 The rtfa case without a planet, with the WFS reporting a pupil-normalised Gaussian blur of phi_r
 (``WFSConfig(model="gaussian", kernel_width)``, the paper's Sec. 3.3). Two closed loops (ideal
 and blurred WFS) give the exposures to convergence (the rule of
-:func:`experiments.metrics.loop_convergence_point`), and one open-loop estimate with the blurred
+:func:`experiments.metrics.reduction_point`), and one open-loop estimate with the blurred
 WFS (DM flat, so the true coefficients are known) gives the scale factor and the ratio
 correlation of the coefficients.
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from experiments import figures
 from experiments.executor import Task
-from experiments.metrics import (LOOP_CONVERGENCE_REDUCTION, convergence_point, loop_convergence_point,
+from experiments.metrics import (REDUCTION_FACTOR, convergence_point, reduction_point,
                                  ratio_correlation, scale_factor)
 from experiments.registry import Experiment, Outcome, Row
 from experiments.report import fmt
@@ -52,9 +52,9 @@ def plan(params, seed):
 
 def summarize(params, results, folder):
     ideal, blurred, estimate = results
-    reduction = LOOP_CONVERGENCE_REDUCTION
+    reduction = REDUCTION_FACTOR
     loops = {"ideal": ideal, "imperfect": blurred}
-    converged = {name: loop_convergence_point(run["exposures"], run["variance"], run["variance_initial"], reduction)
+    converged = {name: reduction_point(run["exposures"], run["variance"], run["variance_initial"], reduction)
                  for name, run in loops.items()}
     floors = {name: convergence_point(run["exposures"], run["variance"])[1] for name, run in loops.items()}
     true = np.asarray(estimate["true_coefficients"])

@@ -15,8 +15,10 @@ CONVERGENCE_BAND = 2.0
 """A converged curve stays within this factor of its floor, above and below (variance units)."""
 CONVERGENCE_TAIL = 1 / 3
 """The floor is the median over this final fraction of the checkpoints."""
-LOOP_CONVERGENCE_REDUCTION = 100.0
-"""A closed loop has converged once its residual NCPA variance stays this factor below the initial."""
+REDUCTION_FACTOR = 100.0
+"""99% of the NCPA variance removed: a closed loop has converged once its residual stays this
+factor below the initial variance; an open-loop estimate, once its error stays this factor
+below the NCPA's own variance."""
 
 
 def pupil_mask(pupil: np.ndarray) -> np.ndarray:
@@ -86,14 +88,17 @@ def convergence_point(exposures, variance, band: float = CONVERGENCE_BAND, tail:
     return float(exposures[first]), floor
 
 
-def loop_convergence_point(exposures, variance, initial: float, reduction: float = LOOP_CONVERGENCE_REDUCTION):
-    """Exposures a closed loop needs to converge: the first update after which the residual
-    NCPA variance stays at or below ``initial / reduction`` (rad^2) for the rest of the run.
+def reduction_point(exposures, variance, initial: float, reduction: float = REDUCTION_FACTOR):
+    """The first checkpoint from which the variance stays at or below ``initial / reduction``
+    (rad^2) to the end of the run; None when the last checkpoint is above it.
 
-    With gain g an exact estimate leaves (1 - g)^2 of the variance per update (0.04 at g = 0.8),
+    For a closed loop (``initial``: the NCPA variance before the first update) this is its
+    convergence. With gain g an exact estimate leaves (1 - g)^2 of the variance per update (0.04 at g = 0.8),
     so the default 100 (99% of the NCPA variance removed) takes an ideal loop two updates; a
-    loop whose floor or fluctuations reach above the threshold converges later or never (None:
-    the last update is above it).
+    loop whose floor or fluctuations reach above the threshold converges later or never. For an
+    open-loop estimate (``initial``: the true NCPA's variance, that of the zero estimate) it is
+    the exposures needed to remove 99% of the NCPA, less sensitive to a curve's late wander
+    than :func:`convergence_point`.
     """
     exposures, variance = np.asarray(exposures, float), np.asarray(variance, float)
     if exposures.ndim != 1 or exposures.shape != variance.shape or len(exposures) < 1:

@@ -84,12 +84,12 @@ def test_a_curve_that_never_learns_the_ncpa_has_not_converged():
 def test_loop_convergence_of_an_ideal_and_a_floored_loop():
     exposures = np.arange(150, 16 * 150 + 1, 150)
     ideal = 1e-2 * 0.04 ** np.arange(1, 17)  # gain 0.8, exact estimates: (1 - g)^2 per update
-    assert metrics.loop_convergence_point(exposures, ideal, 1e-2) == 300  # 4e-4 > 1e-4, then below
+    assert metrics.reduction_point(exposures, ideal, 1e-2) == 300  # 4e-4 > 1e-4, then below
     floored = np.maximum(ideal, 2e-4)  # an additive bias sets a floor above initial / 100
-    assert metrics.loop_convergence_point(exposures, floored, 1e-2) is None
-    assert metrics.loop_convergence_point(exposures, floored, 1e-2, reduction=10) == 150
+    assert metrics.reduction_point(exposures, floored, 1e-2) is None
+    assert metrics.reduction_point(exposures, floored, 1e-2, reduction=10) == 150
     excursion = ideal.copy()
     excursion[9] = 5e-4  # an unstable update delays convergence past it
-    assert metrics.loop_convergence_point(exposures, excursion, 1e-2) == 11 * 150
+    assert metrics.reduction_point(exposures, excursion, 1e-2) == 11 * 150
     with pytest.raises(ValueError, match="reduction"):
-        metrics.loop_convergence_point(exposures, ideal, 1e-2, reduction=1.0)
+        metrics.reduction_point(exposures, ideal, 1e-2, reduction=1.0)

@@ -112,6 +112,7 @@ def test_more_search_functions_converge_more_slowly(quick_all):
     few, many = sweep[4]["methods"]["AL"], sweep[13]["methods"]["AL"]
     assert few["converged_at"] is not None and many["converged_at"] is not None
     assert many["converged_at"] > few["converged_at"]
+    assert many["removed_99_at"] > few["removed_99_at"]
     # and more slowly in the curve itself: after 50 exposures the 13-mode estimate is far worse
     assert many["variance"][1] > 10 * few["variance"][1]
 
