@@ -303,7 +303,7 @@ def sustained(args):
             mid = good + 0.5 * (bad - good) if good else 0.25 * bad
             ok, achieved = rate_trial(mid, ring, args.rate_seconds)
             if ok:
-                good = achieved
+                good = max(good, achieved)    # the rate written, which may fall short of mid
             else:
                 bad = mid
         print(f"  maximum sustained rate with ring {ring}: {good:.0f} Hz "
