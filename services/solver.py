@@ -16,11 +16,14 @@ from __future__ import annotations
 
 import copy
 import multiprocessing
+import os
 import pickle
 import threading
 import time
 
 import numpy as np
+
+from .base import normal_priority
 
 OUT_OF_BAND_BYTES = 1 << 16     # ndarray attributes at least this big travel as raw bytes
 CLOSE_WAIT_S = 5.0
@@ -72,8 +75,6 @@ def unpack(meta: bytes, receive) -> object:
 def _serve(conn, blas_threads: int) -> None:
     """The child: solve each job until told to stop or the worker's end of the pipe closes."""
     from threadpoolctl import threadpool_limits
-
-    from .base import normal_priority
     normal_priority()
     threadpool_limits(blas_threads)
     used = 0.0                 # CPU seconds spent on jobs (not the start-up imports)
@@ -121,13 +122,21 @@ class SolverProcess:
         return None if self._process is None else self._process.pid
 
     def start(self) -> None:
-        """Spawn the child (about a second of imports) if it is not running."""
+        """Spawn the child (about a second of imports) if it is not running. The calling
+        thread is SCHED_OTHER while it spawns, so the child never imports at real-time
+        priority."""
         if self._process is not None and self._process.is_alive():
             return
         parent, child = self._context.Pipe()
         self._process = self._context.Process(target=_serve, args=(child, self.blas_threads),
                                               name="rtfa-solver", daemon=True)
-        self._process.start()
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+        normal_priority()
+        try:
+            self._process.start()
+        finally:
+            if policy != os.SCHED_OTHER:
+                os.sched_setscheduler(0, policy, param)
         child.close()
         self._conn = parent
 

@@ -265,10 +265,10 @@ class Worker(Service):
             if self.combined is None:
                 self.combined = Stream.open(s.dm)
             if self.wfs_reader is None:
-                self.wfs_reader = Stream.open(s.wfs).reader()
+                self.wfs_reader = self._input(s.wfs, self.model.pupil.shape, "WFS phase maps")
                 self._wfs = np.empty(self.wfs_reader.shape, self.wfs_reader.dtype)
             if self.cam_reader is None:
-                self.cam_reader = Stream.open(s.camera).reader()
+                self.cam_reader = self._input(s.camera, self.model.camera_shape, "camera frames")
                 self._cam = np.empty(self.cam_reader.shape, self.cam_reader.dtype)
         except FileNotFoundError as exc:
             self._log_waiting(str(exc))
@@ -292,9 +292,16 @@ class Worker(Service):
         if self.channel.shape != self.command_shape or self.channel.dtype != np.float32:
             raise ValueError(f"{self.channel.name} has shape {self.channel.shape} dtype "
                              f"{self.channel.dtype}; expected {self.command_shape} float32")
-        if self.cam_reader is not None and self.cam_reader.shape != self.model.camera_shape:
-            raise ValueError(f"camera frames are {self.cam_reader.shape}, the model expects "
-                             f"{self.model.camera_shape}")
+
+    @staticmethod
+    def _input(name: str, shape, what: str):
+        """A reader of input stream ``name``; ValueError when its frames are not ``shape``."""
+        reader = Stream.open(name).reader()
+        if tuple(reader.shape) != tuple(shape):
+            reader.close()
+            raise ValueError(f"{name}: {what} are {tuple(reader.shape)}, the model expects "
+                             f"{tuple(shape)} ([optics] pupil_samples / camera_shape)")
+        return reader
 
     def on_connected(self) -> None:
         if self._solver is not None:      # spawned from the normal-priority thread
@@ -313,6 +320,10 @@ class Worker(Service):
             try:
                 _, info = self.cam_reader.read(timeout=READ_WAIT_S, out=self._cam)
             except TimeoutError:
+                if self._solve is not None:
+                    # a paced bench (sim_wfs.max_lead) waits for this solve: the input timeout
+                    # counts from its end
+                    self._last_input = time.monotonic()
                 idle = time.monotonic() - self._last_input
                 self._poll_solve()
                 self._report_progress()

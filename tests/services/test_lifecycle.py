@@ -112,11 +112,9 @@ def test_background_work_of_a_fifo_loop_runs_below_it_and_solves_at_normal_prior
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
         with ThreadPoolExecutor(1, initializer=background_priority) as pool:
             assert pool.submit(os.sched_getscheduler, 0).result() == os.SCHED_OTHER
-        solver.start()
-        deadline = time.monotonic() + 30
-        while os.sched_getscheduler(solver.pid) != os.SCHED_OTHER:   # set as the child starts
-            assert time.monotonic() < deadline, "the solver child stayed SCHED_FIFO"
-            time.sleep(0.05)
+        solver.start()                      # spawned at normal priority, never FIFO
+        assert os.sched_getscheduler(solver.pid) == os.SCHED_OTHER
+        assert os.sched_getscheduler(0) == os.SCHED_FIFO       # the caller's policy is back
     finally:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         solver.close()

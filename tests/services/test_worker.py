@@ -6,7 +6,7 @@ private MILK_SHM_DIR); stepping them in turn makes each frame's path determinist
 import numpy as np
 import pytest
 
-from services.base import State
+from services.base import Disconnected, State
 from services.config import load
 from services.dm_sink import DMSink
 from services.report import TruthNCPA
@@ -122,6 +122,26 @@ def test_frames_pair_by_number_never_by_arrival_order(tmp_path, monkeypatch, fas
         sink.shutdown()
 
 
+@pytest.mark.parametrize("stream, shape, what", [("rtfa_camera", (32, 32), "camera frames"),
+                                                 ("rtfa_wfs", (48, 48), "WFS phase maps")])
+def test_input_of_the_wrong_shape_is_refused_naming_it(tmp_path, monkeypatch, fast, stream,
+                                                      shape, what):
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    config = load(overrides=[f'run.run_dir="{tmp_path}"', f'run.state_dir="{tmp_path}"', *fast])
+    sink = DMSink(config)
+    sink.connect()
+    for name in ("rtfa_wfs", "rtfa_camera"):
+        Stream.create(name, shape if name == stream else (64, 64), "float32")
+    worker = Worker(config)
+    try:
+        with pytest.raises(ValueError, match=rf"{stream}: {what} are \({shape[0]}, {shape[1]}\), "
+                                             r"the model expects \(64, 64\)"):
+            worker.connect()
+    finally:
+        worker.shutdown()
+        sink.shutdown()
+
+
 def test_closed_loop_reduces_the_bench_ncpa(bench_factory):
     bench = bench_factory()
     initial = bench.residual_variance()
@@ -189,6 +209,21 @@ def test_a_solve_never_stalls_frame_intake(bench_factory, solver):
     assert worker.counters["discarded"] > 0             # (taken while it ran, never queued)
     assert worker.counters["dropped"] == 0
     bench.until(lambda: worker.counters["updates"] >= 1)
+
+
+def test_no_frames_while_solving_is_not_an_input_loss(bench_factory):
+    """A paced bench (sim_wfs.max_lead) waits for the solve: the input timeout counts from its
+    end; after it, silence is an input loss again."""
+    bench = bench_factory("worker.input_timeout_s=0.1")
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker._solve is not None)
+    while worker._solve is not None:                      # no frame comes while it solves
+        worker.step()
+    assert worker.loop_closed
+    with pytest.raises(Disconnected, match="no camera frame"):
+        for _ in range(5):
+            worker.step()
 
 
 def test_sustained_dm_saturation_opens_the_loop(bench_factory, capsys):
