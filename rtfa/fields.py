@@ -54,36 +54,44 @@ class FieldStack:
         self._mode_images = imager.mode_images.reshape(len(modes), rows * cols).astype(dtype)
         self._rows_matrix_t = np.ascontiguousarray(imager.mft.rows_matrix.T).astype(dtype)  # (N_y, rows)
         self._cols_matrix_t = np.ascontiguousarray(imager.mft.cols_matrix.T).astype(dtype)  # (cols, N_x)
-        self._n_modes = len(modes)
+        n_modes = len(modes)
         self._phase = np.empty((n, n), np.finfo(dtype).dtype)
-        self._carrier = np.empty((n, n), dtype)  # exp(i phi_r), (x, y) order
-        self._stack = np.empty((n, n_fields, n), dtype)
-        self._half = np.empty((cols, n_fields * n), dtype)
-        self._focal = np.empty((cols * n_fields, rows), dtype)
-        self._coeffs = np.empty(n_fields * self._n_modes, dtype)
-        self._leak = np.empty((n_fields, rows * cols), dtype)
+        carrier = np.empty((n, n), dtype)  # exp(i phi_r), (x, y) order
+        stack = np.empty((n, n_fields, n), dtype)
+        half = np.empty((cols, n_fields * n), dtype)
+        focal = np.empty((cols * n_fields, rows), dtype)
+        coeffs = np.empty(n_fields * n_modes, dtype)
+        leak = np.empty((n_fields, rows, cols), dtype)
         self._fields = np.empty((n_fields, rows * cols), dtype)
+        # Every view compute() uses, made once (a view costs as much as a small ufunc call).
+        self._carrier_parts = (carrier.real, carrier.imag)
+        self._carrier_rows, self._carrier_flat = carrier[:, np.newaxis, :], carrier.reshape(-1)
+        self._stack, self._stack_2d = stack, stack.reshape(n, n_fields * n)
+        self._half, self._half_2d = half, half.reshape(cols * n_fields, n)
+        self._focal, self._focal_fields = focal, focal.reshape(cols, n_fields, rows).transpose(1, 2, 0)
+        self._coeffs, self._leak, self._fields_3d = coeffs, leak, self._fields.reshape(n_fields, rows, cols)
+        if n_modes == 1:  # order 2 (piston only): the leak is an outer product, no BLAS call
+            self._leak_product = np.multiply
+            self._leak_operands = (coeffs.reshape(n_fields, 1, 1), self._mode_images.reshape(1, rows, cols))
+            self._leak_out = leak
+        else:
+            self._leak_product = np.matmul
+            self._leak_operands = (coeffs.reshape(n_fields, n_modes), self._mode_images)
+            self._leak_out = leak.reshape(n_fields, rows * cols)
 
     def compute(self, phase: np.ndarray) -> np.ndarray:
         """Fields (F, n_pixels) in sqrt(photons) for one AO residual phase map (N, N) in rad.
 
         Pixels are the search region's, row-major. The returned array is an internal buffer.
         """
-        rows, cols = self.model.imager.mft.shape
-        n, f = self.model.n_pupil, self.n_fields
-        carrier, theta = self._carrier, self._phase
+        theta = self._phase
         np.copyto(theta, phase.T, casting="same_kind")
-        np.cos(theta, out=carrier.real)
-        np.sin(theta, out=carrier.imag)
-        np.multiply(self._modulators, carrier[:, np.newaxis, :], out=self._stack)
-        np.matmul(self._cols_matrix_t, self._stack.reshape(n, f * n), out=self._half)  # (cols, F N_y)
-        np.matmul(self._half.reshape(cols * f, n), self._rows_matrix_t, out=self._focal)  # (cols F, rows)
-        np.matmul(self._mode_weights, carrier.reshape(-1), out=self._coeffs)
-        coeffs = self._coeffs.reshape(f, self._n_modes)
-        if self._n_modes == 1:  # order 2 (piston only): an outer product, no BLAS call
-            np.multiply(coeffs, self._mode_images, out=self._leak)
-        else:
-            np.matmul(coeffs, self._mode_images, out=self._leak)
-        np.copyto(self._fields.reshape(f, rows, cols), self._focal.reshape(cols, f, rows).transpose(1, 2, 0))
-        np.subtract(self._fields, self._leak, out=self._fields)
+        np.cos(theta, out=self._carrier_parts[0])
+        np.sin(theta, out=self._carrier_parts[1])
+        np.multiply(self._modulators, self._carrier_rows, out=self._stack)
+        np.matmul(self._cols_matrix_t, self._stack_2d, out=self._half)  # (cols, F N_y)
+        np.matmul(self._half_2d, self._rows_matrix_t, out=self._focal)  # (cols F, rows)
+        np.matmul(self._mode_weights, self._carrier_flat, out=self._coeffs)
+        self._leak_product(*self._leak_operands, out=self._leak_out)
+        np.subtract(self._focal_fields, self._leak, out=self._fields_3d)
         return self._fields

@@ -67,6 +67,9 @@ class RegressionForm:
             self.conjugate_columns = None
         self.product_columns = np.arange(start, start + len(pairs))
         self.n_unknowns = start + len(pairs)
+        self._linear = slice(self.linear_columns[0], self.linear_columns[-1] + 1)
+        self._conjugate = None if self.conjugate_columns is None else slice(self._linear.stop, self._linear.stop + k)
+        self._quadratic = slice(self.n_unknowns - len(pairs), self.n_unknowns)
         # Field stack layout: [E_0, E_1..E_K, (E_planet), (E_kl for the second-order term)].
         self.planet_field = k + 1 if self.planet else None
         self._second_fields = np.arange(k + 1 + self.planet, k + 1 + self.planet + len(pairs))
@@ -84,13 +87,15 @@ class RegressionForm:
         return np.stack(stack).astype(np.complex128)
 
     def allocate(self, n_pixels: int) -> dict:
-        """Scratch buffers for :meth:`fill` (allocated once per accumulator)."""
+        """Scratch buffers for :meth:`fill` and their views (made once per accumulator)."""
         k, n_p = self.n_modes, len(self.products)
-        real = np.float32
+        split = np.empty((2 * k, 2 * n_pixels), np.float32)  # [Re E_k | Im E_k], then twice that
+        left = np.empty((n_p, 2 * n_pixels), np.float32)
         return {
-            "split": np.empty((2 * k, 2 * n_pixels), real),  # [Re E_k | Im E_k], then twice that
-            "left": np.empty((n_p, 2 * n_pixels), real),
-            "right": np.empty((n_p, 2 * n_pixels), real),
+            "split": split, "split_re": split[:k, :n_pixels], "split_im": split[:k, n_pixels:],
+            "split_single": split[:k], "split_double": split[k:],
+            "left": left, "left_re": left[:, :n_pixels], "left_im": left[:, n_pixels:],
+            "right": np.empty((n_p, 2 * n_pixels), np.float32),
             "probe": np.empty(n_pixels, np.complex64),
             "cross": np.empty((k, n_pixels), np.complex64),
             "second": np.empty((n_p, n_pixels), np.complex64),
@@ -106,44 +111,43 @@ class RegressionForm:
             row = out[self.planet_column]
             np.multiply(planet.real, planet.real, out=row, casting="same_kind")
             row += planet.imag * planet.imag
-        lin = slice(self.linear_columns[0], self.linear_columns[-1] + 1)
         cross, probe = scratch["cross"], scratch["probe"]
         if self.form == "phase":
             # 2 Re(i conj(E_0) E_k) = Re((2i conj(E_0)) E_k)
             np.multiply(np.conj(e0, out=probe), 2j, out=probe)
             np.multiply(modes, probe, out=cross)
-            np.copyto(out[lin], cross.real)
+            np.copyto(out[self._linear], cross.real)
         else:
             # i conj(E_0) E_k is conj(b_k); its conjugate b_k multiplies a*.
+            linear = out[self._linear]
             np.multiply(np.conj(e0, out=probe), 1j, out=probe)
-            np.multiply(modes, probe, out=out[lin])
-            np.conjugate(out[lin], out=out[lin.stop : lin.stop + k])
+            np.multiply(modes, probe, out=linear)
+            np.conjugate(linear, out=out[self._conjugate])
         if not self.quadratic:
             return
-        quad = slice(lin.stop + (k if self.form == "complex" else 0), self.n_unknowns)
         if self.form == "complex":
             # C_kl = conj(E_k) E_l for all (k, l), row-major over (k, l).
-            np.multiply(np.conj(modes)[:, np.newaxis, :], modes[np.newaxis, :, :], out=out[quad].reshape(k, k, -1))
+            np.multiply(np.conj(modes)[:, np.newaxis, :], modes[np.newaxis, :, :],
+                        out=out[self._quadratic].reshape(k, k, -1))
             return
         # (2 - d_kl) Re(conj(E_k) E_l) = (2 - d_kl) (Re E_k Re E_l + Im E_k Im E_l) for the (k <= l)
         # pairs: gather the pairs' rows of [Re | Im] (the right factor from the doubled copy where
         # k != l), multiply, fold the halves straight into the output rows.
-        n_pix = e0.shape[0]
-        split, left, right = scratch["split"], scratch["left"], scratch["right"]
-        np.copyto(split[:k, :n_pix], modes.real)
-        np.copyto(split[:k, n_pix:], modes.imag)
-        np.multiply(split[:k], 2.0, out=split[k:])
-        np.take(split, self.products[:, 0], axis=0, out=left, mode="clip")
-        np.take(split, self._weighted_right, axis=0, out=right, mode="clip")
-        np.multiply(left, right, out=left)
-        products = out[quad]
-        np.add(left[:, :n_pix], left[:, n_pix:], out=products)
+        left = scratch["left"]
+        np.copyto(scratch["split_re"], modes.real)
+        np.copyto(scratch["split_im"], modes.imag)
+        np.multiply(scratch["split_single"], 2.0, out=scratch["split_double"])
+        np.take(scratch["split"], self.products[:, 0], axis=0, out=left, mode="clip")
+        np.take(scratch["split"], self._weighted_right, axis=0, out=scratch["right"], mode="clip")
+        np.multiply(left, scratch["right"], out=left)
+        products = out[self._quadratic]
+        np.add(scratch["left_re"], scratch["left_im"], out=products)
         if self.second_order:
             second = scratch["second"]
             np.take(fields, self._second_fields, axis=0, out=second, mode="clip")
             second *= np.conj(e0)  # conj(E_0) E_kl
-            np.multiply(second.real, self._weights, out=left[:, :n_pix])
-            products -= left[:, :n_pix]
+            np.multiply(second.real, self._weights, out=scratch["left_re"])
+            products -= scratch["left_re"]
 
     def min_frames(self, method: str, n_pixels: int) -> int:
         """Fewest frames a solver needs: PL/AL are minimum-norm (any T >= 1); the joint solve

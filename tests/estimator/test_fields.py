@@ -5,7 +5,7 @@ import pytest
 
 import rtfa
 from rtfa.fields import FieldStack
-from rtfa.optics import strehl_from_pupil
+from rtfa.optics import CoronagraphicImager, MatrixFourierTransform, PerfectCoronagraph, strehl_from_pupil
 
 from conftest import relative_error
 
@@ -74,3 +74,19 @@ def test_intensity_model_reproduces_exact_images(bench, basis, double_fields):
         assert with_second < 0.03
         assert first < 1.5 * rms  # the dropped -phi_u^2/2 term: first order in the NCPA
     assert 2.5 < errors[0.07] / errors[0.02] < 4.5  # it scales linearly with the NCPA
+
+
+@pytest.mark.parametrize("order", [4, 6])
+def test_higher_order_coronagraphs_match_exact_fields(bench, basis, order):
+    """Orders 4 and 6 remove 3 and 6 pupil modes: the leak term is then a real matrix product."""
+    kwargs = {**bench.model_kwargs(), "coronagraph_order": order, "precision": "double"}
+    model = rtfa.InstrumentModel(**kwargs)
+    stack = FieldStack(model, np.concatenate([np.ones((1, 64, 64)), basis[:1]]))
+    phase = bench.residual_phases(1)[0]
+    fields = stack.compute(phase)
+    mft = MatrixFourierTransform(bench.grid, (64, 64), (32.0, 32.0), 2.0)
+    imager = CoronagraphicImager(PerfectCoronagraph(bench.pupil, order, bench.grid), mft)
+    carrier = bench.amplitude * bench.pupil * np.exp(1j * phase)
+    for field, modulator in zip(fields, (1.0, basis[0])):
+        exact = region(model, imager.forward(carrier * modulator))
+        np.testing.assert_allclose(field, exact, rtol=0, atol=1e-10 * np.abs(exact).max())
