@@ -12,8 +12,9 @@ Cases, each one ``rtfa run`` of the default config (K = 14, T_c = 150, AL) on tm
    (``worker.solver = "thread"``: it holds the GIL) and in its child process (the default), side
    by side; ``p99_ratio_thread_vs_process`` compares their latency p99. Skipped when the kernel
    refuses SCHED_FIFO.
-3. ``free-running``: ``sim_wfs.rate_hz = 0`` with the bench paced to the worker
-   (``max_lead = 16``): the sustained closed-loop frame rate with no frame dropped.
+3. ``free-running`` (and ``free-running-rt`` with ``run.rt_priority``): ``sim_wfs.rate_hz = 0``
+   with the bench paced to the worker (``max_lead = 16``): the sustained closed-loop frame rate
+   with no frame dropped.
 
 Every service runs one BLAS thread (``run.blas_threads = 1``; this process too). The load
 average before and after each case is recorded: other work on the machine shares its cores.
@@ -93,8 +94,11 @@ def main(argv=None) -> int:
         results += [thread, process]
     else:
         print("SCHED_FIFO refused: clocked-rt skipped", file=sys.stderr)
-    results.append(case("free-running", args.free_frames,
-                        ["sim_wfs.rate_hz=0", "sim_wfs.max_lead=16"]))
+    free = ["sim_wfs.rate_hz=0", "sim_wfs.max_lead=16"]
+    results.append(case("free-running", args.free_frames, free))
+    if realtime_allowed():
+        results.append(case("free-running-rt", args.free_frames,
+                            [*free, f"run.rt_priority={args.rt_priority}"]))
     with open(args.out, "w") as f:
         for r in results:
             line = json.dumps(r)

@@ -91,10 +91,15 @@ class Logger:
 
 
 def default_run_dir() -> str:
-    """$XDG_RUNTIME_DIR/rtfa, else /tmp/rtfa-<uid>."""
+    """$XDG_RUNTIME_DIR/rtfa, else /dev/shm/rtfa-<uid> (tmpfs), else /tmp/rtfa-<uid>.
+
+    The status files are replaced ``run.publish_hz`` times a second from the frame loops: on
+    tmpfs that costs ~30 µs, on a disk file system (ext4) 0.2-1.6 ms."""
     xdg = os.environ.get("XDG_RUNTIME_DIR")
     if xdg and os.path.isdir(xdg):
         return os.path.join(xdg, "rtfa")
+    if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK):
+        return f"/dev/shm/rtfa-{os.getuid()}"
     return f"/tmp/rtfa-{os.getuid()}"
 
 

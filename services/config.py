@@ -58,7 +58,8 @@ class StreamsConfig:
 class RunConfig:
     """Where services keep PID files, status files and saved state."""
 
-    run_dir: str = setting("", help="PID/status files; '' = $XDG_RUNTIME_DIR/rtfa or /tmp/rtfa-$UID")
+    run_dir: str = setting("", help="PID/status files; '' = $XDG_RUNTIME_DIR/rtfa, else "
+                                    "/dev/shm/rtfa-$UID, else /tmp/rtfa-$UID")
     state_dir: str = setting("", help="saved state; '' = ~/.local/state/rtfa/<instance>")
     publish_hz: float = setting(10.0, min=0.1, max=1000.0, help="status/telemetry publish rate")
     blas_threads: int = setting(1, min=1, max=256, help="BLAS threads per service process")

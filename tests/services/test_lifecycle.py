@@ -118,3 +118,12 @@ def test_background_work_of_a_fifo_loop_runs_below_it_and_solves_at_normal_prior
     finally:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         solver.close()
+
+
+def test_default_run_dir_is_the_runtime_dir_else_tmpfs(monkeypatch, tmp_path):
+    from services.base import default_run_dir
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    assert default_run_dir() == str(tmp_path / "rtfa")
+    monkeypatch.delenv("XDG_RUNTIME_DIR")
+    tmpfs = os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK)
+    assert default_run_dir() == f"{'/dev/shm' if tmpfs else '/tmp'}/rtfa-{os.getuid()}"
