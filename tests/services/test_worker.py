@@ -7,19 +7,43 @@ import numpy as np
 import pytest
 
 from services.base import Disconnected, State
-from services.config import load
+from services.config import bench_config, load
 from services.dm_sink import DMSink
 from services.report import TruthNCPA
 from services.sim_camera import SimCamera
 from services.sim_wfs import SimWFS
 from services.worker import Worker
+from simulators.camera import ScienceCamera
+from simulators.dm import DeformableMirror
 from streams import Stream
+
+
+class HardwareCamera:
+    """A camera like the instrument's: the bench's optics, but it only writes frames (none of
+    sim-camera's DMCNT/DMFRAME keywords saying which frames saw a new DM shape)."""
+
+    def __init__(self, config):
+        self.camera = ScienceCamera(bench_config(config))
+        self.dm = DeformableMirror(config.dm, self.camera.grid)
+        self.truth = Stream.open(config.streams.truth).reader()
+        self.combined = Stream.open(config.streams.dm)
+        self.out = Stream.create(config.streams.camera, config.optics.camera_shape, "float32")
+        self.phase = np.empty(self.truth.shape, np.float32)
+
+    def step(self):
+        _, info = self.truth.read(timeout=1.0, out=self.phase)
+        frame = self.camera.image(self.phase, self.dm.opd(self.combined.latest()[0]))
+        self.out.write(frame.astype(np.float32), cnt0=info.cnt0)
+
+    def shutdown(self):
+        for s in (self.truth, self.combined, self.out):
+            s.close()
 
 
 class InProcessBench:
     """dm-sink, sim-wfs (free-running), sim-camera and the worker, one frame at a time."""
 
-    def __init__(self, tmp_path, monkeypatch, fast, *overrides):
+    def __init__(self, tmp_path, monkeypatch, fast, *overrides, hardware_camera=False):
         monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
         (tmp_path / "run").mkdir()              # (made by the PID lock in a service process)
         self.config = load(overrides=[f'run.run_dir="{tmp_path / "run"}"',
@@ -31,9 +55,12 @@ class InProcessBench:
         assert self.sink.connect()
         self.wfs = SimWFS(self.config)
         assert self.wfs.connect()
-        self.camera = SimCamera(self.config)
-        assert self.camera.connect()
-        self.camera.on_connected()
+        if hardware_camera:
+            self.camera = HardwareCamera(self.config)
+        else:
+            self.camera = SimCamera(self.config)
+            assert self.camera.connect()
+            self.camera.on_connected()
         self.worker = Worker(self.config)
         assert not self.worker.connect()        # attaches its readers: the clock may start
         self.truth = TruthNCPA(self.config)
@@ -74,8 +101,8 @@ class InProcessBench:
 def bench_factory(tmp_path, monkeypatch, fast):
     made = []
 
-    def make(*overrides):
-        made.append(InProcessBench(tmp_path, monkeypatch, fast, *overrides))
+    def make(*overrides, **options):
+        made.append(InProcessBench(tmp_path, monkeypatch, fast, *overrides, **options))
         return made[-1]
 
     yield make
@@ -195,6 +222,22 @@ def test_settings_change_while_running(bench_factory):
     with pytest.raises(ValueError, match="set method"):
         worker.control_set("method", "XX")
     assert worker.settings["gain"] == 0.0 and worker.settings["method"] == "joint"
+
+
+def test_a_camera_without_dm_keywords_skips_settle_frames(bench_factory):
+    bench = bench_factory("worker.settle_frames=5", hardware_camera=True)
+    worker = bench.worker
+    initial = bench.residual_variance()
+    worker.control_loop("close")
+    for update in range(1, 4):
+        bench.until(lambda: worker.counters["updates"] >= update)
+        discarded, waited = worker.counters["discarded"], 0
+        while worker.accumulator.frames == 0:
+            bench.frame()
+            waited += 1
+        # one frame for dm00disp to show the command (C04), then settle_frames skipped
+        assert waited == 6 and worker.counters["discarded"] - discarded == 5
+    assert bench.residual_variance() < initial / 30
 
 
 @pytest.mark.parametrize("solver", ["process", "thread"])
