@@ -1,5 +1,8 @@
 """The single-process Bench: frame numbering and time, determinism, DM correction, truth outputs."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -36,6 +39,28 @@ def test_same_seed_is_bit_identical_and_another_seed_is_not():
         assert np.array_equal(a.image, b.image)
     assert not np.array_equal(frames[0][-1].true_phase, frames[2][-1].true_phase)
     assert not np.array_equal(frames[0][-1].image, frames[2][-1].image)
+
+
+FRAME_HASH_SCRIPT = """
+import hashlib
+from simulators.bench import Bench
+from simulators.config import BenchConfig
+bench = Bench(BenchConfig(seed=0))  # the default bench: AO calibrated on its grid at construction
+digest = hashlib.sha256()
+for _ in range(150):
+    frame = bench.step()
+    digest.update(frame.true_phase.tobytes()); digest.update(frame.image.tobytes())
+print(digest.hexdigest())
+"""
+
+
+def test_same_seed_is_bit_identical_across_fresh_processes():
+    """FFT plans and BLAS paths must not depend on timing: every process gets the same frames."""
+    runs = [subprocess.Popen([sys.executable, "-c", FRAME_HASH_SCRIPT], stdout=subprocess.PIPE, text=True)
+            for _ in range(4)]
+    digests = {run.communicate(timeout=120)[0].strip() for run in runs}
+    assert all(run.returncode == 0 for run in runs)
+    assert len(digests) == 1, digests
 
 
 def test_the_pupil_is_the_shared_circular_aperture():
