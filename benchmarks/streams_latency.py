@@ -37,6 +37,14 @@ from streams import semaphore  # noqa: E402
 
 SHAPE = (64, 64)
 _NS = 1_000_000_000
+FIFO_ENV = "STREAMS_BENCH_READER_FIFO"      # --fifo, passed on to the reader processes
+
+
+def reader_priority() -> None:
+    """Put this reader process SCHED_FIFO when --fifo asked for it."""
+    prio = int(os.environ.get(FIFO_ENV, "0"))
+    if prio:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
 
 
 def load() -> str:
@@ -140,6 +148,7 @@ def cold(label: str, fn, samples: int = 1000, before=None) -> None:
 
 # ---------------------------------------------------------------- 2. latency
 def reader_main(name: str, frames: int, spin: float, keep_latency: bool):
+    reader_priority()
     r = Stream.open(name).reader()
     out = np.empty(SHAPE, np.float32)
     print("ready", flush=True)
@@ -209,6 +218,7 @@ def run_stream(name, frames, rate, seconds, ring, spin, keep_latency):
 
 def floor_reader(mm, sem, frames: int, spin: bool, pipe_w: int):
     """Child side of the floor test: wait on the bare semaphore (or poll the counter)."""
+    reader_priority()
     words = np.ndarray((2,), np.int64, buffer=mm, offset=64)
     lat = []
     last = 0
@@ -324,13 +334,20 @@ def main():
     p.add_argument("--rate-precision", type=float, default=0.05,
                    help="stop the rate bisection at this relative width")
     p.add_argument("--skip", default="", help="comma list of parts to skip: calls,latency,rate")
+    p.add_argument("--fifo", type=int, default=0, metavar="PRIO",
+                   help="run the readers SCHED_FIFO at this priority (needs the privilege; "
+                   "0: the normal scheduler). The writer stays normal: its busy-wait pacing "
+                   "at SCHED_FIFO would trip the kernel's RT throttling")
     args = p.parse_args()
+    os.environ[FIFO_ENV] = str(args.fifo)
     skip = set(filter(None, args.skip.split(",")))
     os.environ["MILK_SHM_DIR"] = tempfile.mkdtemp(prefix="streams-bench-")
     print(f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
           f"{os.cpu_count()} cpus ({platform.processor() or platform.machine()}), "
           f"Python {platform.python_version()}, numpy {np.__version__}, "
-          f"semaphore counts read from memory: {semaphore.VALUE_WORD_IS_COUNT}; {load()}")
+          f"semaphore counts read from memory: {semaphore.VALUE_WORD_IS_COUNT}, "
+          f"readers {f'SCHED_FIFO {args.fifo}' if args.fifo else 'normal scheduling'}; "
+          f"{load()}")
     with threadpool_limits(limits=1):
         if "calls" not in skip:
             print("\nper-call costs, one process, median over 300 rounds of 100 calls "
