@@ -99,11 +99,21 @@ def _set_ts(ts: layout.Timespec, ns: int) -> None:
 
 
 def _time_to_ns(t) -> int:
-    """Epoch time given as float/int seconds or a (tv_sec, tv_nsec) pair, in nanoseconds."""
+    """Epoch time given as float/int seconds or a (tv_sec, tv_nsec) pair, in nanoseconds.
+
+    ValueError when it is not finite or outside 1970 .. 2**63 s (a timespec's range).
+    """
     if isinstance(t, tuple):
         sec, nsec = t
-        return int(sec) * _NS + int(nsec)
-    return round(float(t) * _NS)
+        ns = int(sec) * _NS + int(nsec)
+    else:
+        seconds = float(t)
+        if not math.isfinite(seconds):
+            raise ValueError(f"atime {t!r} is not a finite time")
+        ns = round(seconds * _NS)
+    if not 0 <= ns < 2**63 * _NS:
+        raise ValueError(f"atime {t!r} is outside 1970 .. 2**63 s since the epoch")
+    return ns
 
 
 @dataclass(slots=True)

@@ -111,6 +111,9 @@ def test_bad_write_leaves_stream_unchanged(shm):
         s.write(frame((6, 4), 2.0))
     with pytest.raises(ValueError, match=r"dtype float32; got shape \(4, 6\) dtype float64"):
         s.write(frame((4, 6), 2.0, "float64"))
+    for bad in (float("nan"), float("inf"), -1.0, 1e30, (-5, 0)):
+        with pytest.raises(ValueError, match="atime"):
+            s.write(frame((4, 6), 2.0), atime=bad)
     assert open(s.path, "rb").read() == before
     s.close()
 
