@@ -11,7 +11,8 @@ precision="single")``
 weighting=False, max_frames=1000, operating_point=None)``
     ``.add(wfs_phase, frame) -> bool`` (False: rejected as non-finite, counted in ``.rejected``),
     ``.frames``, ``.reset()``, ``.snapshot() -> Snapshot``, ``.solve(method, pixel=None)``,
-    ``.min_frames(method)``. ``planet=(dy, dx)`` in lambda/D gives the FA model with the u^2 i_p
+    ``.min_frames(method)``; ``.solve`` (add thread only) is incremental: it caches the normal
+    matrices of the frames already reduced. ``planet=(dy, dx)`` in lambda/D gives the FA model with the u^2 i_p
     column; ``planet=None`` the RTFA (paper Eq. 8). ``form="complex"`` is the paper's exact
     x = [u^2; a; a*; {a_k* a_l}]; ``form="phase"`` the real phase-only form.
 ``Snapshot.solve(method="joint", pixel=None) -> EstimateResult``

@@ -5,7 +5,9 @@ Thread-safety contract
 ``add``, ``reset`` and ``snapshot`` mutate or read the accumulator's buffers and must be called
 from one thread (or serialised by the caller); they hold no locks. ``snapshot()`` copies the
 filled rows (a few MB, milliseconds) into an independent :class:`Snapshot` whose ``solve`` may run
-in any other thread while ``add`` continues. ``Accumulator.solve`` is ``snapshot().solve``.
+in any other thread while ``add`` continues. ``Accumulator.solve`` gives the same result (to
+rounding) without the copy, from the add thread: it keeps the per-pixel normal matrices of the
+frames already reduced and adds only the new frames' (see :meth:`Accumulator.solve`).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 from rtfa.fields import FieldStack
 from rtfa.model import InstrumentModel
 from rtfa.regression import RegressionForm
-from rtfa.solvers import METHODS, EstimateResult, _consistency, solve_rows
+from rtfa.solvers import METHODS, EstimateResult, _consistency, normal_matrices, solve_rows
 
 
 def _check_real_map(name: str, value, shape) -> np.ndarray:
@@ -69,45 +71,52 @@ class Snapshot:
         method : "PL" (one pixel alone; ``pixel`` is its row-major index in the search box,
             default the centre), "AL" (mean of all pixels' PL estimates) or "joint".
         """
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-        need = self.min_frames(method)
-        if self.frames < need:
-            raise ValueError(f"solve(method={method!r}) needs at least {need} frames, got {self.frames}")
-        n_pix = self.model.n_pixels
-        if pixel is not None and not 0 <= int(pixel) < n_pix:
-            raise ValueError(f"pixel must be in [0, {n_pix}), got {pixel!r}")
-        form = self.form
-        x, x_pix, cond, residual, under = solve_rows(form, self.rows, self.y, self.model_intensity, method,
-                                                     self.weighting, pixel)
-        a = x[form.linear_columns] + self.operating_point
-        coefficients = np.real(a).astype(np.float64)
-        phase = np.tensordot(coefficients, self.basis, axes=1)
-        complex_kw = {}
-        if form.form == "complex":
-            complex_kw = {"complex_coefficients": a.astype(np.complex128),
-                          "log_amplitude": -np.tensordot(np.imag(a), self.basis, axes=1)}
-        planet_kw = {}
-        if form.planet:
-            flux = float(np.real(x[form.planet_column]))
-            size = self.model.region_size
-            planet_kw = {"planet_flux": flux, "planet_photons": flux * self.model.star_photons,
-                         "planet_flux_per_pixel": np.real(x_pix[:, form.planet_column]).reshape(size, size)}
-        return EstimateResult(
-            coefficients=coefficients,
-            phase=phase,
-            method=method,
-            form=form.form,
-            frames=self.frames,
-            condition_number=cond,
-            residual_rms=residual,
-            consistency=_consistency(form, x),
-            pixel_coefficients=None if method == "joint" else np.real(x_pix[:, form.linear_columns]),
-            underdetermined=under,
-            unknowns=x_pix if method == "PL" else x,
-            **complex_kw,
-            **planet_kw,
-        )
+        return _solve(self, self.rows, self.y, self.model_intensity, method, pixel)
+
+
+def _solve(source, rows, y, model_intensity, method: str, pixel, normals=None) -> EstimateResult:
+    """Checks, solve and result of pixel-major ``rows`` (P, T, U), ``y``, ``model_intensity``
+    (P, T) for a Snapshot or Accumulator ``source``; ``normals``: their cached normal matrices."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    frames = rows.shape[1]
+    need = source.min_frames(method)
+    if frames < need:
+        raise ValueError(f"solve(method={method!r}) needs at least {need} frames, got {frames}")
+    model, form, point = source.model, source.form, source.operating_point
+    n_pix = model.n_pixels
+    if pixel is not None and not 0 <= int(pixel) < n_pix:
+        raise ValueError(f"pixel must be in [0, {n_pix}), got {pixel!r}")
+    x, x_pix, cond, residual, under = solve_rows(form, rows, y, model_intensity, method, source.weighting, pixel,
+                                                 normals)
+    a = x[form.linear_columns] + point
+    coefficients = np.real(a).astype(np.float64)
+    phase = np.tensordot(coefficients, source.basis, axes=1)
+    complex_kw = {}
+    if form.form == "complex":
+        complex_kw = {"complex_coefficients": a.astype(np.complex128),
+                      "log_amplitude": -np.tensordot(np.imag(a), source.basis, axes=1)}
+    planet_kw = {}
+    if form.planet:
+        flux = float(np.real(x[form.planet_column]))
+        size = model.region_size
+        planet_kw = {"planet_flux": flux, "planet_photons": flux * model.star_photons,
+                     "planet_flux_per_pixel": np.real(x_pix[:, form.planet_column]).reshape(size, size)}
+    return EstimateResult(
+        coefficients=coefficients,
+        phase=phase,
+        method=method,
+        form=form.form,
+        frames=frames,
+        condition_number=cond,
+        residual_rms=residual,
+        consistency=_consistency(form, x),
+        pixel_coefficients=None if method == "joint" else np.real(x_pix[:, form.linear_columns]) + point,
+        underdetermined=under,
+        unknowns=x_pix if method == "PL" else x,
+        **complex_kw,
+        **planet_kw,
+    )
 
 
 class Accumulator:
@@ -162,6 +171,9 @@ class Accumulator:
         self._scratch = self.form.allocate(n_pix)
         self.frames = 0
         self.rejected = 0
+        # Incremental solves: normal matrices of frames [0, _normal_frames), allocated on first solve.
+        self._normals = None
+        self._normal_frames = 0
 
     @property
     def n_unknowns(self) -> int:
@@ -196,9 +208,10 @@ class Accumulator:
         return True
 
     def reset(self) -> None:
-        """Forget all frames (after a DM update) and the rejection count."""
+        """Forget all frames (after a DM update), the rejection count and the cached normal matrices."""
         self.frames = 0
         self.rejected = 0
+        self._normal_frames = 0
 
     def snapshot(self) -> Snapshot:
         """Copy the accumulated frames into an independent, solvable :class:`Snapshot`."""
@@ -211,8 +224,25 @@ class Accumulator:
         return self.form.min_frames(method, self.model.n_pixels)
 
     def solve(self, method: str = "joint", pixel: int | None = None) -> EstimateResult:
-        """Estimate the NCPA from the frames so far (see :meth:`Snapshot.solve`)."""
-        return self.snapshot().solve(method, pixel)
+        """Estimate the NCPA from the frames so far (see :meth:`Snapshot.solve`), in the add thread.
+
+        Incremental: the per-pixel normal matrices (and right-hand sides) of the frames reduced by
+        the previous solve are kept, and only the frames added since are reduced and added, so
+        checkpoint solves on a growing accumulator cost the new frames plus the small solves.
+        ``reset`` clears them. Photon-noise weighting reuses them for its first (unweighted) pass;
+        its reweighted pass is rebuilt from all rows. Equal to ``snapshot().solve`` to rounding.
+        """
+        t = self.frames
+        rows, y = self._rows[:t].transpose(2, 0, 1), self._y[:t].T
+        if self._normals is None:
+            u = self.form.n_unknowns + 1
+            self._normals = np.empty((self.model.n_pixels, u, u), np.result_type(self.form.dtype, np.float64))
+        if self._normal_frames == 0 or self._normal_frames > t:
+            self._normals[...] = 0
+            self._normal_frames = 0
+        normal_matrices(rows[:, self._normal_frames:], y[:, self._normal_frames:], out=self._normals)
+        self._normal_frames = t
+        return _solve(self, rows, y, self._model_intensity[:t].T, method, pixel, self._normals)
 
 
 def estimate(model: InstrumentModel, basis, wfs_phases, frames, method: str = "joint", planet=None,

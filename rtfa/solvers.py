@@ -78,39 +78,49 @@ class EstimateResult:
     operating point a_0 its linear block is the increment a - a_0 (coefficients are a_0 + it)."""
 
 
-def _normal_matrices(rows: np.ndarray, y: np.ndarray, scale: np.ndarray, root_weights: np.ndarray | None):
-    """Per-pixel augmented normal matrices M_p = W_p^H W_p, W_p = [H_p / scale, y_p] (rows weighted
-    by ``root_weights`` (P, T) if given), as (P, U+1, U+1) in double precision.
+def normal_matrices(rows: np.ndarray, y: np.ndarray, root_weights: np.ndarray | None = None,
+                    out: np.ndarray | None = None) -> np.ndarray:
+    """Per-pixel augmented normal matrices M_p = W_p^H W_p, W_p = [H_p, y_p] (rows weighted by
+    ``root_weights`` (P, T) if given), (P, U+1, U+1) in double precision, photons^2.
 
-    ``rows`` (P, T, U) may be any view (the accumulator's is pixel-last in memory): blocks of
-    ``PIXEL_BLOCK`` pixels are gathered into one double-precision (B, T, U+1) work array (whole
-    cache lines, in cache) and multiplied by one batched ``W^T @ W`` (numpy runs SYRK for a real
-    array times its own transpose, and releases the GIL: a solve in a background thread does not
-    hold up ``add``). No (P, T, U) double-precision copy is made.
+    ``out`` given: the rows' contribution is ADDED to it (the accumulator's cache of the rows
+    already reduced), else a new array is returned. ``rows`` (P, T, U) may be any view (the
+    accumulator's is pixel-last in memory): blocks of ``PIXEL_BLOCK`` pixels are gathered into
+    one double-precision (B, T, U+1) work array (whole cache lines, in cache) and multiplied by
+    one batched ``W^T @ W`` (numpy runs SYRK for a real array times its own transpose, and
+    releases the GIL: a solve in a background thread does not hold up ``add``). No (P, T, U)
+    double-precision copy is made.
     """
     n_pix, frames, u = rows.shape
     dtype = np.result_type(rows.dtype, np.float64)
+    if out is None:
+        out = np.zeros((n_pix, u + 1, u + 1), dtype)
+    if frames == 0:
+        return out
     work = np.empty((min(PIXEL_BLOCK, n_pix), frames, u + 1), dtype)
-    inverse = 1.0 / scale
-    out = np.empty((n_pix, u + 1, u + 1), dtype)
+    product = np.empty((min(PIXEL_BLOCK, n_pix), u + 1, u + 1), dtype)
     for start in range(0, n_pix, PIXEL_BLOCK):
         stop = min(start + PIXEL_BLOCK, n_pix)
-        block = work[: stop - start]
-        np.multiply(rows[start:stop], inverse, out=block[..., :u])
+        block, gram = work[: stop - start], product[: stop - start]
+        block[..., :u] = rows[start:stop]
         block[..., u] = y[start:stop]
         if root_weights is not None:
             block *= root_weights[start:stop, :, None]
         left = np.conj(block) if np.iscomplexobj(block) else block
-        np.matmul(left.transpose(0, 2, 1), block, out=out[start:stop])
+        np.matmul(left.transpose(0, 2, 1), block, out=gram)
+        out[start:stop] += gram
     return out
 
 
-def _ridge_solve(gram: np.ndarray, rhs: np.ndarray):
-    """Solve (G + ridge) x = rhs for a stack (P, U, U) by Cholesky (LAPACK posv, one call per
-    system, in place in one Fortran-ordered buffer); returns x (P, U) and per-system cond
-    estimates of H (Cholesky-diagonal ratio)."""
+def _ridge_solve(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray):
+    """Solve the equilibrated (D G D + ridge) z = D rhs, D = diag(1 / scale), for a stack
+    (P, U, U) by Cholesky (LAPACK posv, one call per system, in place in one Fortran-ordered
+    buffer); returns x = D z (P, U) in the units of ``gram`` and per-system cond estimates of the
+    equilibrated H (Cholesky-diagonal ratio)."""
     n_sys, u, _ = gram.shape
-    level = np.real(np.trace(gram, axis1=-2, axis2=-1)) / u
+    inverse = 1.0 / scale
+    outer = np.outer(inverse, inverse)
+    level = np.real(np.einsum("pii,i->p", gram, inverse * inverse)) / u
     ridge = RIDGE * np.where(level > 0, level, 1.0)
     dtype = np.result_type(gram, rhs)
     posv = get_lapack_funcs("posv", (gram,))
@@ -119,14 +129,14 @@ def _ridge_solve(gram: np.ndarray, rhs: np.ndarray):
     x = np.empty((n_sys, u), dtype)
     cond = np.empty(n_sys)
     for p in range(n_sys):
-        work[...] = gram[p]
+        np.multiply(gram[p], outer, out=work)
         diagonal += ridge[p]
-        factor, x[p], info = posv(work, rhs[p], lower=0, overwrite_a=1, overwrite_b=0)
+        factor, x[p], info = posv(work, rhs[p] * inverse, lower=0, overwrite_a=1, overwrite_b=0)
         if info != 0:
             raise np.linalg.LinAlgError(f"normal matrix of system {p} is not positive definite (posv info {info})")
         diag = np.abs(np.diagonal(factor))
         cond[p] = diag.max() / diag.min()
-    return x, cond
+    return x * inverse, cond
 
 
 def _residual_ms(aug_gram: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -137,15 +147,17 @@ def _residual_ms(aug_gram: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.maximum(np.real(yy) - 2 * np.real(np.sum(np.conj(x) * r, axis=-1)) + quad, 0.0)
 
 
-def _solve_joint(normals: np.ndarray, planet: bool):
+def _solve_joint(normals: np.ndarray, planet: bool, scale: np.ndarray):
     """Common x with one u^2 per pixel eliminated: each pixel's augmented normal matrix is
     Schur-reduced on its planet column (the same as projecting that column out of its rows and
-    y), the reduced matrices are summed over pixels, and ONE system n_unknowns - 1 wide is solved.
-    ``planet``: x has a planet column, which ``RegressionForm`` puts first (column 0).
+    y), the reduced matrices are summed over pixels, and ONE system n_unknowns - 1 wide is solved
+    (equilibrated by ``scale``, the columns' rms). ``planet``: x has a planet column, which
+    ``RegressionForm`` puts first (column 0).
 
-    Returns (x per pixel (P, U) in equilibrated units, cond, sum of squared residuals).
+    Returns (x per pixel (P, U) in physical units, cond, sum of squared residuals).
     """
     n_pix, size, _ = normals.shape
+    common = scale[1:] if planet else scale
     if not planet:
         normal = normals.sum(axis=0)
     else:
@@ -155,8 +167,9 @@ def _solve_joint(normals: np.ndarray, planet: bool):
         # sum_p (M_p - <w, p><p, w> / <p, p>) on the common block: one (Uc+1, P) @ (P, Uc+1) GEMM.
         normal = normals[:, 1:, 1:].sum(axis=0) - column.T @ proj
     gram, rhs = normal[:-1, :-1], normal[:-1, -1]
-    eig = np.linalg.eigvalsh(gram)
-    x_common = _ridge_solve(gram[None], rhs[None])[0][0]
+    inverse = 1.0 / common
+    eig = np.linalg.eigvalsh(gram * np.outer(inverse, inverse))
+    x_common = _ridge_solve(gram[None], rhs[None], common)[0][0]
     cond = float(np.sqrt(max(eig[-1], 0.0) / eig[0])) if eig[0] > 0 else float("inf")
     x = np.zeros((n_pix, size - 1), dtype=np.result_type(normal.dtype, x_common.dtype))
     if not planet:
@@ -191,8 +204,12 @@ def _consistency(form: RegressionForm, x: np.ndarray) -> dict:
 
 
 def solve_rows(form: RegressionForm, rows: np.ndarray, y: np.ndarray, model_intensity: np.ndarray,
-               method: str, weighting: bool = False, pixel: int | None = None):
+               method: str, weighting: bool = False, pixel: int | None = None, normals: np.ndarray | None = None):
     """Solve stored rows (P, T, U), y (P, T) and A (P, T) by ``method``.
+
+    ``normals``: the unweighted :func:`normal_matrices` of exactly these rows and y, if already
+    built (the accumulator's incremental cache); built here otherwise. With ``weighting`` the
+    reweighted pass is always rebuilt from the rows (its weights depend on the first solve).
 
     Returns (x, x_per_pixel, cond, residual_rms, underdetermined): x the reported (U,) unknowns
     in physical units, x_per_pixel (P, U).
@@ -200,31 +217,32 @@ def solve_rows(form: RegressionForm, rows: np.ndarray, y: np.ndarray, model_inte
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     n_pix, frames, n_unk = rows.shape
-    power = np.abs(rows) ** 2 if np.iscomplexobj(rows) else np.square(rows)
-    scale = np.sqrt(power.sum(axis=(0, 1), dtype=np.float64) / (n_pix * frames))
+    if normals is None:
+        normals = normal_matrices(rows, y)
+    # Equilibration: every column of H to unit rms over the batch, sum_p diag(G_p) = sum |h|^2.
+    power = np.real(np.einsum("pii->i", normals[:, :n_unk, :n_unk]))
+    scale = np.sqrt(power / (n_pix * frames))
     scale = np.where(scale > 0, scale, 1.0).astype(np.float64)
-    y = y.astype(np.float64)
 
-    def run(root_weights):
-        aug = _normal_matrices(rows, y, scale, root_weights)
+    def run(aug):
         if method == "joint":
-            return _solve_joint(aug, form.planet)
-        x, cond = _ridge_solve(aug[:, :n_unk, :n_unk], aug[:, :n_unk, n_unk])
+            return _solve_joint(aug, form.planet, scale)
+        x, cond = _ridge_solve(aug[:, :n_unk, :n_unk], aug[:, :n_unk, n_unk], scale)
         return x, float(cond.max()), _residual_ms(aug, x).sum()
 
-    x_pix, cond, ssr = run(None)
+    x_pix, cond, ssr = run(normals)
     if weighting:
-        predicted = model_intensity + np.real(np.einsum("ptu,pu->pt", rows / scale, x_pix))
-        x_pix, cond, _ = run(np.sqrt(1.0 / np.maximum(predicted, 1.0)))
-        ssr = np.sum((y - np.real(np.einsum("ptu,pu->pt", rows / scale, x_pix))) ** 2)
+        y = y.astype(np.float64)
+        predicted = model_intensity + np.real(np.einsum("ptu,pu->pt", rows, x_pix))
+        x_pix, cond, _ = run(normal_matrices(rows, y, np.sqrt(1.0 / np.maximum(predicted, 1.0))))
+        ssr = np.sum((y - np.real(np.einsum("ptu,pu->pt", rows, x_pix))) ** 2)
     residual = float(np.sqrt(ssr / (n_pix * frames)))
-    x_pix = x_pix / scale
     if method == "PL":
         x = x_pix[n_pix // 2 if pixel is None else pixel]
     else:
         x = x_pix.mean(axis=0)
     if form.planet:
-        info = np.sum(np.abs(rows[..., form.planet_column]) ** 2, axis=1, dtype=np.float64)
+        info = np.real(normals[:, form.planet_column, form.planet_column])  # sum_t |i_p|^2 per pixel
         x = x.copy()
         x[form.planet_column] = np.sum(info * x_pix[:, form.planet_column]) / np.sum(info)
     underdetermined = method != "joint" and frames < n_unk

@@ -164,3 +164,68 @@ def test_relinearize_removes_the_truncation_bias(model, basis, run):
     again = rtfa.estimate(model, basis, residuals[:200], images[:200], method="AL", relinearize=1)
     assert relative_error(first.coefficients, TRUE_A) > 0.01
     assert relative_error(again.coefficients, TRUE_A) < 1e-3
+
+
+def fresh_solve(model, basis, run, frames, method, **options):
+    return accumulate(model, basis, run, frames=frames, **options).solve(method)
+
+
+@pytest.mark.parametrize("options", [{"planet": (0.0, 3.5)}, {"form": "complex", "planet": (0.0, 3.5)},
+                                     {"weighting": True}], ids=["phase-planet", "complex-planet", "weighted"])
+def test_incremental_solves_equal_a_rebuild(model, basis, run, options):
+    """Solve at 100 frames, add 50, solve again: the cached normal matrices plus the 50 new
+    frames' give what a fresh accumulator of the 150 frames and the snapshot path give."""
+    residuals, images = run
+    acc = rtfa.Accumulator(model, basis, max_frames=150, **options)
+    for phase, image in zip(residuals[:100], images[:100]):
+        acc.add(phase, image)
+    for method in ("PL", "AL", "joint"):
+        acc.solve(method)
+    for phase, image in zip(residuals[100:150], images[100:150]):
+        acc.add(phase, image)
+    assert acc._normal_frames == 100
+    for method in ("joint", "AL", "PL"):
+        incremental = acc.solve(method)
+        assert acc._normal_frames == 150
+        for reference in (fresh_solve(model, basis, run, 150, method, **options), acc.snapshot().solve(method)):
+            np.testing.assert_allclose(incremental.coefficients, reference.coefficients, rtol=1e-10, atol=0)
+            np.testing.assert_allclose(incremental.residual_rms, reference.residual_rms, rtol=1e-8)
+            if "planet" in options:
+                assert incremental.planet_flux == pytest.approx(reference.planet_flux, rel=1e-10)
+
+
+def test_reset_clears_the_cached_normal_matrices(model, basis, run):
+    residuals, images = run
+    acc = accumulate(model, basis, run, frames=120)
+    acc.solve("joint")
+    acc.reset()
+    for phase, image in zip(residuals[150:250], images[150:250]):
+        acc.add(phase, image)
+    fresh = rtfa.estimate(model, basis, residuals[150:250], images[150:250], method="joint")
+    np.testing.assert_allclose(acc.solve("joint").coefficients, fresh.coefficients, rtol=1e-10, atol=0)
+
+
+def test_snapshot_solve_in_a_thread_while_adds_continue(model, basis, run):
+    """The services worker's path: snapshot in the add thread, solve in another while adds go on."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    residuals, images = run
+    acc = rtfa.Accumulator(model, basis, max_frames=200)
+    for phase, image in zip(residuals[:100], images[:100]):
+        acc.add(phase, image)
+    acc.solve("AL")  # a cache exists: the snapshot must not depend on it
+    with ThreadPoolExecutor(1) as pool:
+        future = pool.submit(acc.snapshot().solve, "joint")
+        for phase, image in zip(residuals[100:200], images[100:200]):
+            acc.add(phase, image)
+        threaded = future.result()
+    expected = fresh_solve(model, basis, run, 100, "joint")
+    np.testing.assert_allclose(threaded.coefficients, expected.coefficients, rtol=1e-10, atol=0)
+    np.testing.assert_allclose(acc.solve("joint").coefficients, fresh_solve(model, basis, run, 200, "joint").coefficients,
+                               rtol=1e-10, atol=0)
+
+
+def test_pixel_coefficients_include_the_operating_point(model, basis, run):
+    acc = accumulate(model, basis, run, frames=100, operating_point=0.9 * TRUE_A)
+    res = acc.solve("AL")
+    np.testing.assert_allclose(res.pixel_coefficients.mean(axis=0), res.coefficients, rtol=1e-12)
