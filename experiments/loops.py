@@ -36,7 +36,7 @@ def _solve_methods(accumulator, methods):
 
 
 def estimate_curve(bench, accumulator, frames: int, checkpoint: int, methods=CURVE_METHODS,
-                   skip: int = 0, progress=lambda n: None) -> dict:
+                   skip: int = 0, progress=lambda n: None, keep_frames: bool = False) -> dict:
     """Open-loop convergence curve of the NCPA estimate.
 
     Parameters
@@ -47,6 +47,8 @@ def estimate_curve(bench, accumulator, frames: int, checkpoint: int, methods=CUR
     methods : any of "PL", "AL", "joint".
     skip : frames stepped first and not used (the AO loop's first frames before it acts).
     progress : called with the number of frames stepped.
+    keep_frames : also return the frames used, ``wfs_phases`` (T, N, N) rad and ``images``
+        (T, rows, cols) photons, to re-accumulate the same frames (relinearisation).
 
     Returns
     -------
@@ -61,10 +63,12 @@ def estimate_curve(bench, accumulator, frames: int, checkpoint: int, methods=CUR
         bench.step()
     progress(skip)
     exposures, variance, strehl = [], {m: [] for m in methods}, []
-    solved = {}
+    solved, kept = {}, []
     for n in range(1, frames + 1):
         frame = bench.step()
         accumulator.add(frame.measured_phase, frame.image)
+        if keep_frames:
+            kept.append((np.array(frame.measured_phase), np.array(frame.image)))
         strehl.append(bench.strehl)
         progress(1)
         if n % checkpoint == 0 or n == frames:
@@ -73,7 +77,10 @@ def estimate_curve(bench, accumulator, frames: int, checkpoint: int, methods=CUR
             for method in methods:
                 estimate = np.tensordot(solved[method], basis, axes=1)
                 variance[method].append(pupil_variance(truth - estimate, pupil))
+    out = {} if not keep_frames else {"wfs_phases": np.array([k[0] for k in kept]),
+                                      "images": np.array([k[1] for k in kept])}
     return {
+        **out,
         "exposures": exposures,
         "variance": variance,
         "coefficients": {m: solved[m] for m in methods},

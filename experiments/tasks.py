@@ -10,7 +10,7 @@ import numpy as np
 
 from experiments import setups
 from experiments.loops import CURVE_METHODS, closed_loop, estimate_curve
-from rtfa import Accumulator, Integrator
+from rtfa import Accumulator, Integrator, estimate
 from simulators import Bench
 
 
@@ -28,12 +28,18 @@ def _bench_and_basis(seed, strehl, ncpa, zernikes, fourier, planet_contrast, pup
 def run_estimate_curve(*, seed: int, strehl: float, ncpa, zernikes, fourier=(), planet_contrast=None,
                        fa_planet: bool = True, form: str = "phase", second_order: bool = False, frames: int = 500,
                        checkpoint: int = 25, methods=CURVE_METHODS, pupil_samples: int = 64, wfs=None,
-                       progress) -> dict:
+                       relinearize: int = 0, progress) -> dict:
     """Open-loop estimate (AO closed from frame 0, DM flat): the paper's Sec. 2 runs.
 
     ``fa_planet`` gives the estimator the FA model's planet column at the box centre (the FA
     of the paper); False is the RTFA model. Returns the curve of :func:`estimate_curve` plus the
     true coefficients, the planet contrast estimated by each method and the AO's control radius.
+
+    ``relinearize`` > 0: the same frames (kept from the first pass) are re-accumulated that many
+    times with the model linearised about the previous estimate (:func:`rtfa.estimate`'s
+    Gauss-Newton passes), AL and joint each about their own estimate, PL read off the AL pass;
+    ``coefficients`` and ``planet_contrast`` are then the last pass's, ``coefficients_first_pass``
+    the paper's one-pass estimate, and the curve (``variance``) stays the first pass's.
     """
     config, bench, model, basis = _bench_and_basis(seed, strehl, ncpa, zernikes, fourier, planet_contrast,
                                                    pupil_samples, close_at_frame=0, wfs=wfs)
@@ -41,8 +47,20 @@ def run_estimate_curve(*, seed: int, strehl: float, ncpa, zernikes, fourier=(), 
                               second_order=second_order, max_frames=frames)
     # The AO subtracts a correction lag_frames old: frames before that are open loop, not used.
     curve = estimate_curve(bench, accumulator, frames, checkpoint, methods, skip=config.ao.lag_frames,
-                           progress=progress)
+                           progress=progress, keep_frames=relinearize > 0)
     results = curve.pop("results")
+    if relinearize:
+        phases, images = curve.pop("wfs_phases"), curve.pop("images")
+        planet = setups.planet_offset() if fa_planet else None
+        curve["coefficients_first_pass"] = dict(curve["coefficients"])
+        for method, first in list(results.items()):
+            results[method] = estimate(model, basis, phases, images, method=method, planet=planet,
+                                       relinearize=relinearize - 1, operating_point=first.coefficients, form=form,
+                                       second_order=second_order)
+            curve["coefficients"][method] = results[method].coefficients
+        if "PL" in methods and "AL" in results:
+            curve["coefficients"]["PL"] = results["AL"].pixel_coefficients[model.n_pixels // 2]
+        curve["relinearize"] = int(relinearize)
     curve["planet_contrast"] = {m: r.planet_flux for m, r in results.items()}
     if fa_planet and "PL" in methods:  # PL is the AL solve's centre pixel (see estimate_curve)
         curve["planet_contrast"]["PL"] = float(results["AL"].planet_flux_per_pixel.reshape(-1)[model.n_pixels // 2])

@@ -95,8 +95,13 @@ def test_summary_keys_are_those_the_issue_names(quick_all):
 
 def test_control_recovers_the_planet_within_two_percent_and_the_coefficients(quick_all):
     control = quick_all[2]["control"]
-    assert control["reported_variant"] == "weak-ncpa" and "truncation error" in control["reported_variant_why"]
+    # The reported variant: the paper's model at the paper's NCPA, relinearised on the same frames.
+    assert control["reported_variant"] == "relinearized" and "truncation error" in control["reported_variant_why"]
+    assert control["variants"]["relinearized"]["scale"] == 1.0 and control["variants"]["relinearized"]["form"] == "complex"
     assert control["planet_flux_ratio"] == pytest.approx(1.0, abs=0.02)
+    for method, ratio in control["variants"]["relinearized"]["planet_flux_ratio_by_method"].items():
+        assert ratio == pytest.approx(1.0, abs=0.02), method
+    assert control["variants"]["weak-ncpa"]["planet_flux_ratio"] == pytest.approx(1.0, abs=0.02)
     true, estimated = np.array(control["coefficients_true"]), np.array(control["coefficients_estimated"])
     assert np.all(true != 0) and len(true) == 4  # Z43-Z46, each present
     np.testing.assert_allclose(estimated, true, rtol=1e-3)
