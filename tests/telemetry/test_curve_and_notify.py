@@ -215,17 +215,19 @@ def test_a_service_on_a_public_address_serves_only_keyed_clients(keys, tmp_path)
     plain = TelemetrySubscriber(f"tcp://127.0.0.1:{tel}")
     intruder = TelemetrySubscriber(f"tcp://127.0.0.1:{tel}", curve=intruder_keys)
     try:
-        got = friend.recv(30.0)
-        assert got is not None and got["service"] == "dm-sink", log.read_text()
-        assert plain.recv(1.0) is None and intruder.recv(0.2) is None
-        for who in (None, intruder_keys):
-            with ControlClient(f"tcp://127.0.0.1:{ctl}", timeout=0.5, curve=who) as stranger:
-                with pytest.raises(TimeoutError):
-                    stranger.request("zero")
-        with ControlClient(f"tcp://127.0.0.1:{ctl}", timeout=5, curve=client_keys) as keyed:
-            reply = keyed.request("status")
+        with ControlClient(f"tcp://127.0.0.1:{ctl}", timeout=30, curve=client_keys) as keyed:
+            assert keyed.request("status")["ok"], log.read_text()       # the service is up
+            for who in (None, intruder_keys):
+                with ControlClient(f"tcp://127.0.0.1:{ctl}", timeout=0.5,
+                                   curve=who) as stranger:
+                    with pytest.raises(TimeoutError):
+                        stranger.request("zero")
+            reply = keyed.request("set", "saturation_frames", 7)   # a change: published now
         assert reply["ok"] and reply["state"]["state"] == "OPERATING"
         assert reply["state"]["trips"] == 0                      # the strangers tripped nothing
+        got = friend.recv(10.0)
+        assert got is not None and got["service"] == "dm-sink", log.read_text()
+        assert plain.recv(0.5) is None and intruder.recv(0.2) is None
     finally:
         for s in (friend, plain, intruder):
             s.close()
