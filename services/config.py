@@ -146,7 +146,12 @@ class WorkerConfig:
     pair_window: int = setting(256, min=1, help="unpaired frames kept waiting for a partner")
     residual_growth_limit: float = setting(10.0, min=0.0,
                                            help="open when a solve's residual rms exceeds this "
-                                                "many times the first batch's (0 = off)")
+                                                "many times the first batch's (0 = off; "
+                                                "not checked while T_c < unknowns)")
+    residual_floor: float = setting(1.0, min=0.0,
+                                    help="photons/px/frame: residual growth below this many "
+                                         "times the limit is not divergence (a noiseless "
+                                         "bench's residuals sit at rounding level)")
     estimate_rms_limit: float = setting(1.0, min=0.0,
                                         help="open when an estimate's rms over the pupil "
                                              "exceeds this, rad (0 = off)")

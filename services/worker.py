@@ -486,14 +486,17 @@ class Worker(Service):
             self.open_loop(f"estimate diverged: rms {estimate_rms:.3g} rad > "
                            f"worker.estimate_rms_limit {w.estimate_rms_limit}")
             return
-        if self._first_residual is None or self._first_residual[0] != self._solve_settings:
+        if result.underdetermined:
+            pass  # fewer frames than unknowns: the fit is exact and its residual means nothing
+        elif self._first_residual is None or self._first_residual[0] != self._solve_settings:
             # residuals compare only between solves of one T_c, method and model
             self._first_residual = (self._solve_settings, result.residual_rms)
         elif w.residual_growth_limit and result.residual_rms > (
-                w.residual_growth_limit * self._first_residual[1]):
+                w.residual_growth_limit * max(self._first_residual[1], w.residual_floor)):
             self.open_loop(f"estimate diverged: residual rms {result.residual_rms:.3g} > "
-                           f"{w.residual_growth_limit} x the first batch's "
-                           f"{self._first_residual[1]:.3g}")
+                           f"{w.residual_growth_limit} x max(the first batch's "
+                           f"{self._first_residual[1]:.3g}, worker.residual_floor "
+                           f"{w.residual_floor:g}) ph/px")
             return
         try:
             command = self.integrator.update(result)

@@ -314,6 +314,21 @@ def test_a_growing_residual_opens_the_loop(bench_factory, capsys):
     assert "loop OPENED: estimate diverged: residual rms" in capsys.readouterr().err
 
 
+def test_exact_fits_and_rounding_level_residuals_never_trip_the_growth_guard(bench_factory, capsys):
+    # AL with T_c = 30 < the 120 unknowns: every per-pixel fit is exact, its residual is rounding
+    bench = bench_factory("worker.residual_growth_limit=1.5", "algorithm.batch_frames=30")
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker.counters["updates"] >= 4, 2000)
+    assert worker.loop_closed and worker._first_residual is None
+    # joint at T_c = 30 is overdetermined; once converged its residuals sit far below a photon
+    worker.control_set("method", "joint")
+    start = worker.counters["updates"]
+    bench.until(lambda: worker.counters["updates"] >= start + 3, 2000)
+    assert worker.loop_closed
+    assert "diverged" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("policy", ["hold", "zero"])
 def test_dm_channel_exit_policy(bench_factory, policy):
     bench = bench_factory(f'worker.exit_policy="{policy}"')

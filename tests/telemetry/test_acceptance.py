@@ -86,9 +86,6 @@ class Bench:
             "ao.control_radius=13.14", "ao.close_at_frame=0", "algorithm.batch_frames=60",
             "worker.close_loop_at_frame=20", f"sim_wfs.rate_hz={RATE_HZ}", "sim_wfs.max_lead=0",
             "run.publish_hz=50", "network.telemetry_hwm=20", "network.telemetry_sndbuf=4096",
-            # the noiseless bench converges to residuals ~1e-3 ph/px that vary >10x from batch
-            # to batch: the relative residual-growth guard would open the loop by itself
-            "worker.residual_growth_limit=0",
             *(f'{SECTIONS[n]}.telemetry="{a}"' for n, a in self.telemetry.items()),
             *(f'{SECTIONS[n]}.control="{a}"' for n, a in self.control.items())]
         self.env = {**os.environ, "MILK_SHM_DIR": str(self.shm)}
