@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -145,6 +146,9 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"rtfa: config: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `rtfa ... | head`: the reader left; end quietly like other tools
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

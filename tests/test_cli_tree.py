@@ -37,3 +37,12 @@ def test_unknown_command_is_refused_with_its_name():
     out = subprocess.run([*rtfa_command(), "frobnicate"], capture_output=True, text=True)
     assert out.returncode == 2
     assert "frobnicate" in out.stderr
+
+
+def test_a_reader_that_leaves_early_ends_the_command_quietly():
+    # `rtfa config dump | head -0`: the pipe is closed before the command writes
+    dump = subprocess.Popen([*rtfa_command(), "config", "dump"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    dump.stdout.close()
+    stderr = dump.stderr.read().decode()
+    assert dump.wait(timeout=30) == 141
+    assert "Traceback" not in stderr and "BrokenPipeError" not in stderr
