@@ -31,7 +31,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import zmq
 
-from .telemetry import MAX_MESSAGE_BYTES, SCHEMA_VERSION, CurveConfig, bind, pack, \
+from .telemetry import MAX_MESSAGE_BYTES, SCHEMA_VERSION, CurveConfig, SocketOwner, bind, pack, \
     secure_client, unpack
 
 COMMANDS = {"status": 0, "loop": 1, "set": 2, "zero": 0, "save": 0, "shutdown": 0}
@@ -188,7 +188,7 @@ def parse_request(request, settable: dict[str, Setting]) -> tuple[str, list]:
     return cmd, args
 
 
-class ControlServer:
+class ControlServer(SocketOwner):
     """A REP socket serving ``target`` (a :class:`Controllable`); the service calls
     :meth:`poll` from its loop, so requests run between frames, in the loop's thread.
 
@@ -276,18 +276,9 @@ class ControlServer:
         elif cmd == "shutdown":
             t.control_shutdown()
 
-    def close(self) -> None:
-        if not self._socket.closed:
-            self._socket.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
-class ControlClient:
+class ControlClient(SocketOwner):
     """Sends control requests to a :class:`ControlServer` and waits for the reply.
 
     A REQ socket in relaxed/correlated mode: after a timeout the next request can go at once
@@ -322,12 +313,3 @@ class ControlClient:
                              f"{reply!r:.200}")
         return reply
 
-    def close(self) -> None:
-        if not self._socket.closed:
-            self._socket.close(0)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

@@ -34,7 +34,7 @@ from streams import Stream
 from streams.errors import StreamError
 from streams.layout import DATATYPE_CODES, DATATYPES
 
-from .telemetry import CurveConfig, bind, secure_client
+from .telemetry import CurveConfig, SocketOwner, bind, secure_client
 
 HEADER_SIZE = 256
 NAME_SIZE = 128
@@ -148,7 +148,7 @@ class _Source:
             self.stream = None
 
 
-class ImageRelayServer:
+class ImageRelayServer(SocketOwner):
     """Serves frames of ``stream_names`` to :class:`RelayClient` peers at ``address``.
 
     Call :meth:`poll` repeatedly (or :meth:`serve`); it answers requests and sends the frames
@@ -279,14 +279,9 @@ class ImageRelayServer:
             source.close()
         self._socket.close()
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
-class RelayClient:
+class RelayClient(SocketOwner):
     """Requests frames of stream ``name`` from an :class:`ImageRelayServer` (a DEALER).
 
     Each :meth:`get` sends one request (one credit). ``hung_up`` becomes True when the server
@@ -333,12 +328,3 @@ class RelayClient:
         frame = np.frombuffer(message, dtype, offset=HEADER_SIZE).reshape(header["shape"])
         return header, frame
 
-    def close(self) -> None:
-        if not self._socket.closed:
-            self._socket.close(0)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

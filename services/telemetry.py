@@ -183,7 +183,23 @@ def bind(socket: zmq.Socket, address: str, curve: CurveConfig | None) -> str:
 
 
 # ----------------------------------------------------------------------------- publishing
-class TelemetryPublisher:
+class SocketOwner:
+    """Owns one ZeroMQ socket ``self._socket``: ``close()`` discards what is queued; a context manager."""
+
+    _socket: zmq.Socket
+
+    def close(self) -> None:
+        if not self._socket.closed:
+            self._socket.close(0)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class TelemetryPublisher(SocketOwner):
     """Publishes ``service``'s telemetry on an XPUB socket bound to ``address``; never blocks.
 
     Parameters
@@ -264,16 +280,6 @@ class TelemetryPublisher:
         except zmq.Again:
             pass
 
-    def close(self) -> None:
-        """Close the socket (queued messages are discarded)."""
-        if not self._socket.closed:
-            self._socket.close(0)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 class Throttle:
@@ -324,7 +330,7 @@ def _same(a, b) -> bool:
 
 
 # ----------------------------------------------------------------------------- subscribing
-class TelemetrySubscriber:
+class TelemetrySubscriber(SocketOwner):
     """Receives telemetry from one or more publishers (SUB connected to each address).
 
     Parameters
@@ -394,12 +400,3 @@ class TelemetrySubscriber:
         self._last_seq[key] = body["seq"]
         return body
 
-    def close(self) -> None:
-        if not self._socket.closed:
-            self._socket.close(0)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
