@@ -9,13 +9,6 @@ PROCS = os.path.join(os.path.dirname(__file__), "procs.py")
 
 
 @pytest.fixture
-def shm(tmp_path, monkeypatch):
-    """A private stream directory, exported to child processes through MILK_SHM_DIR."""
-    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
-    return tmp_path
-
-
-@pytest.fixture
 def spawn():
     """Start helper processes (procs.py); every one still running is killed at the end."""
     children = []

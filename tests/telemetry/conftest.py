@@ -4,13 +4,6 @@ import pytest
 
 
 @pytest.fixture
-def shm(tmp_path, monkeypatch):
-    """A private stream directory (MILK_SHM_DIR), also seen by child processes."""
-    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
-    return tmp_path
-
-
-@pytest.fixture
 def in_thread():
     """Run ``poller(timeout_ms)`` in a background thread until the test ends (or ``stop()``)."""
     threads = []
