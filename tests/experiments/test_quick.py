@@ -2,7 +2,7 @@
 
 One module-scoped run of all six experiments (2 worker processes) feeds the per-experiment
 assertions; a second run of one experiment in-process checks that the same seed gives the same
-numbers (to SAME_SEED_RTOL, see there), and the Dask test does the same on a real
+numbers bit for bit, and the Dask test does the same on a real
 ``distributed.LocalCluster``.
 """
 
@@ -21,14 +21,10 @@ from experiments.runner import reproduce
 
 CONTEXT_KEYS = {"started", "wall_seconds", "task_seconds", "executor", "command"}
 """summary.json keys that describe the run (time, executor), not its numbers."""
-SAME_SEED_RTOL = 1e-5
-"""Same seed, another process: simulators/ao.py plans its FFTs with FFTW_MEASURE, which picks the
-algorithm by timing, so a fresh process can round differently (measured: ~1e-7 relative in the
-control coefficients). Not bit-identical until it plans with FFTW_ESTIMATE or fixed wisdom."""
 
 
 def assert_same_numbers(found, expected, path="summary"):
-    """Equal structure, keys and non-float values; floats within SAME_SEED_RTOL."""
+    """Equal structure, keys and values, floats bit for bit (the bench is bit-reproducible in any process)."""
     if isinstance(expected, dict):
         assert isinstance(found, dict) and set(found) == set(expected), path
         for key in expected:
@@ -38,8 +34,6 @@ def assert_same_numbers(found, expected, path="summary"):
         assert isinstance(found, list) and len(found) == len(expected), path
         for i, (a, b) in enumerate(zip(found, expected)):
             assert_same_numbers(a, b, f"{path}[{i}]")
-    elif isinstance(expected, float):
-        assert found == pytest.approx(expected, rel=SAME_SEED_RTOL, abs=1e-300), path
     else:
         assert found == expected, path
 
@@ -173,7 +167,7 @@ def test_same_seed_gives_the_same_numbers_in_process_another_seed_does_not(quick
     assert_same_numbers(summaries_of(tmp_path, "control"), found)
     reproduce(["control"], tmp_path / "other", quick=True, seed=4, executor=LocalExecutor(1))
     other = summaries_of(tmp_path / "other", "control")
-    assert other["planet_flux_ratio"] != pytest.approx(found["planet_flux_ratio"], rel=100 * SAME_SEED_RTOL)
+    assert other["planet_flux_ratio"] != pytest.approx(found["planet_flux_ratio"], rel=1e-3)
 
 
 def test_dask_local_cluster_gives_the_local_numbers(quick_all, tmp_path):
