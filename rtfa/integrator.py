@@ -72,6 +72,8 @@ class Integrator:
     leak : fraction of the previous command forgotten per update, in [0, 1).
     stroke_limit : clip of each command element, metres of OPD (or actuator units with a
         projection); None for no clip.
+    step_limit : largest change of any command element in one update, same units (the DM's
+        rate limit: a wrong estimate moves the mirror by at most this much per T_c); None for none.
     batch_frames : T_c, frames accumulated per update (see :meth:`batch_ready`).
     projection : optional :class:`ActuatorProjection`; the command is then actuator commands.
 
@@ -80,16 +82,20 @@ class Integrator:
     """
 
     def __init__(self, wavelength: float, gain: float = 0.8, leak: float = 0.0, stroke_limit: float | None = None,
-                 batch_frames: int = 150, projection: ActuatorProjection | None = None):
+                 batch_frames: int = 150, projection: ActuatorProjection | None = None,
+                 step_limit: float | None = None):
         if not wavelength > 0:
             raise ValueError(f"wavelength must be positive (metres), got {wavelength!r}")
         if int(batch_frames) != batch_frames or batch_frames < 1:
             raise ValueError(f"batch_frames must be a positive integer, got {batch_frames!r}")
         if stroke_limit is not None and not (np.isfinite(stroke_limit) and stroke_limit > 0):
             raise ValueError(f"stroke_limit must be a positive stroke (metres) or None, got {stroke_limit!r}")
+        if step_limit is not None and not (np.isfinite(step_limit) and step_limit > 0):
+            raise ValueError(f"step_limit must be a positive step (metres) or None, got {step_limit!r}")
         self.wavelength = float(wavelength)
         self.gain, self.leak = gain, leak
         self.stroke_limit = None if stroke_limit is None else float(stroke_limit)
+        self.step_limit = None if step_limit is None else float(step_limit)
         self.batch_frames = int(batch_frames)
         self.projection = projection
         self.updates = 0
@@ -149,6 +155,8 @@ class Integrator:
             raise ValueError(f"estimate gives a command of shape {step.shape}, the integrator holds "
                              f"{self._command.shape}")
         new = (1.0 - self.leak) * self._command + self.gain * step
+        if self.step_limit is not None:
+            new = self._command + np.clip(new - self._command, -self.step_limit, self.step_limit)
         if self.stroke_limit is not None:
             clipped = np.abs(new) >= self.stroke_limit
             new = np.clip(new, -self.stroke_limit, self.stroke_limit)

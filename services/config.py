@@ -127,6 +127,8 @@ class AlgorithmConfig:
     batch_frames: int = setting(150, min=1, max=1_000_000, help="T_c, frames per update")
     gain: float = setting(0.8, min=0.0, max=2.0)
     leak: float = setting(0.0, min=0.0, max=0.999)
+    step_limit: float = setting(0.0, min=0.0, help="largest change of any DM element per update, "
+                                                   "metres of OPD (the rate limit; 0 = none)")
     region_center: tuple[int, int] = setting((32, 39), help="(row, col) of the search box, px")
     region_size: int = setting(13, min=1, max=255)
     planet: tuple[float, float] = setting((0.0, 3.5), help="(dy, dx) lambda/D of the FA model's "

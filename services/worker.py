@@ -121,7 +121,8 @@ class Worker(Service):
         self.command_shape = dm_command_shape(config)
         self.projection = self._projection() if config.dm.model == "actuators" else None
         self.integrator = rtfa.Integrator(config.optics.wavelength, a.gain, a.leak,
-                                          config.dm.stroke_limit, a.batch_frames, self.projection)
+                                          config.dm.stroke_limit, a.batch_frames, self.projection,
+                                          step_limit=a.step_limit or None)
         self.accumulator = self._new_accumulator()
         self.loop_closed = False
         self._auto_close_done = False

@@ -53,6 +53,23 @@ def test_gain_leak_and_clip():
         integ.leak = 1.0
 
 
+def test_step_limit_bounds_each_update_and_the_loop_still_gets_there():
+    """The DM rate limit: no element moves by more than step_limit per update."""
+    phase = np.linspace(-1.0, 1.0, 64).reshape(8, 8)  # rad; OPD up to ~0.25 um at 1.6 um
+    target = phase * WAVELENGTH / (2 * np.pi)
+    limit = 0.1 * np.abs(target).max()
+    integ = rtfa.Integrator(WAVELENGTH, gain=1.0, step_limit=limit)
+    previous = np.zeros_like(target)
+    for _ in range(12):
+        residual = (target - previous) * 2 * np.pi / WAVELENGTH  # what a perfect estimator sees
+        command = integ.update(residual)
+        assert np.abs(command - previous).max() <= limit * (1 + 1e-12)
+        previous = command
+    np.testing.assert_allclose(command, target, atol=1e-15)  # bounded steps, same destination
+    with pytest.raises(ValueError, match="step_limit must be a positive step"):
+        rtfa.Integrator(WAVELENGTH, step_limit=0.0)
+
+
 def test_non_finite_estimate_is_refused_and_command_kept():
     integ = rtfa.Integrator(WAVELENGTH, gain=1.0)
     good = integ.update(np.ones((8, 8)))

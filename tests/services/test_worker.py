@@ -329,6 +329,19 @@ def test_exact_fits_and_rounding_level_residuals_never_trip_the_growth_guard(ben
     assert "diverged" not in capsys.readouterr().err
 
 
+def test_step_limit_bounds_how_far_one_update_moves_the_channel(bench_factory):
+    bench = bench_factory("algorithm.step_limit=2e-9")
+    worker = bench.worker
+    channel = Stream.open("dm00disp04")
+    worker.control_loop("close")
+    commands = [channel.latest()[0].copy()]
+    for updates in (1, 2):
+        bench.until(lambda: worker.counters["updates"] >= updates)
+        commands.append(channel.latest()[0].copy())
+    steps = [np.abs(b.astype(np.float64) - a).max() for a, b in zip(commands, commands[1:])]
+    assert all(0 < step <= 2e-9 * (1 + 1e-6) for step in steps), steps
+
+
 @pytest.mark.parametrize("policy", ["hold", "zero"])
 def test_dm_channel_exit_policy(bench_factory, policy):
     bench = bench_factory(f'worker.exit_policy="{policy}"')
