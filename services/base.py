@@ -450,13 +450,15 @@ def service_main(cls, argv=None) -> int:
 
 def run_service(cls, config_path, overrides, instance) -> int:
     """Load and validate the config (exit 2 naming the bad key), then run the service."""
-    from .config import ConfigError, load
+    from .config import ConfigError, load, settings_lines
     log = Logger(instance or cls.name)
     try:
         config = load(config_path, overrides)
     except ConfigError as exc:
         log.error(f"config: {exc}")
         return 2
+    for line in settings_lines(config) if config.run.log_settings else ():
+        log.info(f"setting {line}")
     if config.streams.dir:
         os.environ["MILK_SHM_DIR"] = config.streams.dir
     limit_threads(config)

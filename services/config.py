@@ -63,6 +63,8 @@ class RunConfig:
     state_dir: str = setting("", help="saved state; '' = ~/.local/state/rtfa/<instance>")
     publish_hz: float = setting(10.0, min=0.1, max=1000.0, help="status/telemetry publish rate")
     blas_threads: int = setting(1, min=1, max=256, help="BLAS threads per service process")
+    log_settings: bool = setting(True, help="log every effective setting at start (one INFO line "
+                                             "per section); rtfa run turns it off")
     rt_priority: int = setting(0, min=0, max=99,
                                help="SCHED_FIFO priority of each service's frame loop (0 = normal "
                                     "scheduling); the worker's solver process stays at normal "
@@ -461,6 +463,26 @@ def check_endpoints(config) -> None:
 def dump(config) -> str:
     """The effective config as TOML text (what ``rtfa config dump`` prints)."""
     return _to_toml(to_table(config))
+
+
+def settings_lines(config) -> list[str]:
+    """Every effective setting, one line per top-level section: ``[ao] lag_frames=1 ...``.
+
+    Nested tables are flattened to dotted keys; top-level scalars share the first line. What a
+    service logs at start, as the observatories' apps do.
+    """
+    def flatten(table, prefix=""):
+        for key, value in table.items():
+            if isinstance(value, dict):
+                yield from flatten(value, f"{prefix}{key}.")
+            elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+                yield f"{prefix}{key}=[" + ", ".join("{" + " ".join(flatten(v)) + "}" for v in value) + "]"
+            else:
+                yield f"{prefix}{key}={'none' if value is None else _toml_value(value)}"
+    table = to_table(config)
+    top = [f"{k}={_toml_value(v)}" for k, v in table.items() if not isinstance(v, dict)]
+    lines = [f"[] {' '.join(top)}"] if top else []
+    return lines + [f"[{k}] {' '.join(flatten(v))}" for k, v in table.items() if isinstance(v, dict)]
 
 
 def _toml_value(v) -> str:

@@ -76,7 +76,8 @@ def _private_overrides(config, root: str, frames: int) -> list[str]:
     shm = config.streams.dir or os.path.join(root, "shm")
     os.makedirs(shm, exist_ok=True)
     return [f'streams.dir="{shm}"', f'run.run_dir="{os.path.join(root, "run")}"',
-            f'run.state_dir="{os.path.join(root, "state")}"', f"sim_wfs.frames={frames}"]
+            f'run.state_dir="{os.path.join(root, "state")}"', f"sim_wfs.frames={frames}",
+            "run.log_settings=false"]  # the job's terminal shows progress, not 70 setting lines
 
 
 def private_root() -> str:

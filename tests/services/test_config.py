@@ -103,3 +103,15 @@ def test_service_with_unknown_key_fails_naming_it(tmp_path):
         assert proc.returncode == 2
         assert "worker.loop_gian" in proc.stderr
         assert " ERROR " in proc.stderr
+
+
+def test_settings_lines_hold_every_effective_setting():
+    config = cfg.load(overrides=["worker.channel=6"])
+    lines = cfg.settings_lines(config)
+    table = tomllib.loads(cfg.dump(config))
+    sections = [k for k, v in table.items() if isinstance(v, dict)]
+    assert [line.split(" ", 1)[0] for line in lines] == ["[]"] + [f"[{s}]" for s in sections]
+    worker = next(line for line in lines if line.startswith("[worker] "))
+    assert "channel=6" in worker.split() and all(f"{key}=" in worker for key in table["worker"])
+    atmosphere = next(line for line in lines if line.startswith("[atmosphere] "))
+    assert atmosphere.count("{height=") == len(table["atmosphere"]["layers"])

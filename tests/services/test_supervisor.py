@@ -81,11 +81,13 @@ def test_up_status_down_with_an_actuator_dm(deployment):
 def test_rtfa_service_runs_each_service(deployment):
     deployment.overrides += ["sim_wfs.rate_hz=200", "sim_wfs.max_lead=0"]
     env = {**os.environ, "MILK_SHM_DIR": str(deployment.shm)}
-    procs = {}
+    procs, logs = {}, {}
     for name in SERVICES:
-        procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", "service", name,
-                                        *deployment.args()], stdout=subprocess.DEVNULL,
-                                       stderr=subprocess.DEVNULL, env=env)
+        logs[name] = deployment.shm.parent / f"{name}.log"
+        with open(logs[name], "w") as log:
+            procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", "service", name,
+                                            *deployment.args()], stdout=subprocess.DEVNULL,
+                                           stderr=log, env=env)
         deployment.children.append(procs[name])
         deployment.wait(name, lambda s: s["state"] in (State.READY, State.OPERATING), 60,
                         f"{name} ready")
@@ -94,6 +96,10 @@ def test_rtfa_service_runs_each_service(deployment):
         procs[name].send_signal(signal.SIGTERM)
         assert procs[name].wait(5) == 0
         assert deployment.status(name)["state_name"] == "SHUTDOWN"
+    for name in SERVICES:  # every effective setting is logged at start, the overrides included
+        text = logs[name].read_text()
+        assert " INFO " + name + ": setting [worker] channel=4 " in text
+        assert "[sim_wfs] rate_hz=200.0 max_lead=0 " in text
 
 
 def test_a_crashing_service_is_restarted_with_growing_backoff_then_given_up(tmp_path):
