@@ -80,12 +80,18 @@ def convergence_point(exposures, variance, band: float = CONVERGENCE_BAND, tail:
         return None, float(np.median(finite)) if finite.size else float("nan")
     n_tail = max(2, math.ceil(tail * len(variance)))
     floor = float(np.median(variance[-n_tail:]))
-    inside = (variance >= floor / band) & (variance <= floor * band)
-    if not inside[-1] or (reference is not None and floor >= reference / band):
+    if reference is not None and floor >= reference / band:
         return None, floor
-    outside = np.flatnonzero(~inside)
-    first = 0 if outside.size == 0 else outside[-1] + 1
-    return float(exposures[first]), floor
+    return _settled_from(exposures, (variance >= floor / band) & (variance <= floor * band)), floor
+
+
+def _settled_from(exposures, ok):
+    """The exposures of the first checkpoint from which ``ok`` holds to the end of the run; None
+    when it does not hold at the last checkpoint."""
+    if not ok[-1]:
+        return None
+    failed = np.flatnonzero(~ok)
+    return float(exposures[0 if failed.size == 0 else failed[-1] + 1])
 
 
 def reduction_point(exposures, variance, initial: float, reduction: float = REDUCTION_FACTOR):
@@ -106,11 +112,7 @@ def reduction_point(exposures, variance, initial: float, reduction: float = REDU
                          f"{exposures.shape} and {variance.shape}")
     if not (math.isfinite(initial) and initial > 0 and math.isfinite(reduction) and reduction > 1):
         raise ValueError(f"initial must be a variance > 0 and reduction a factor > 1, got {initial!r}, {reduction!r}")
-    above = ~(np.isfinite(variance) & (variance <= initial / reduction))
-    if above[-1]:
-        return None
-    outside = np.flatnonzero(above)
-    return float(exposures[0 if outside.size == 0 else outside[-1] + 1])
+    return _settled_from(exposures, np.isfinite(variance) & (variance <= initial / reduction))
 
 
 def scale_factor(estimated, true) -> float:
