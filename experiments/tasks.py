@@ -43,27 +43,27 @@ def run_estimate_curve(*, seed: int, strehl: float, ncpa, zernikes, fourier=(), 
     """
     config, bench, model, basis = _bench_and_basis(seed, strehl, ncpa, zernikes, fourier, planet_contrast,
                                                    pupil_samples, close_at_frame=0, wfs=wfs)
-    accumulator = Accumulator(model, basis, planet=setups.planet_offset() if fa_planet else None, form=form,
-                              second_order=second_order, max_frames=frames)
+    planet = setups.planet_offset() if fa_planet else None
+    accumulator = Accumulator(model, basis, planet=planet, form=form, second_order=second_order, max_frames=frames)
     # The AO subtracts a correction lag_frames old: frames before that are open loop, not used.
     curve = estimate_curve(bench, accumulator, frames, checkpoint, methods, skip=config.ao.lag_frames,
                            progress=progress, keep_frames=relinearize > 0)
     results = curve.pop("results")
     if relinearize:
         phases, images = curve.pop("wfs_phases"), curve.pop("images")
-        planet = setups.planet_offset() if fa_planet else None
         curve["coefficients_first_pass"] = dict(curve["coefficients"])
         for method, first in list(results.items()):
             results[method] = estimate(model, basis, phases, images, method=method, planet=planet,
                                        relinearize=relinearize - 1, operating_point=first.coefficients, form=form,
                                        second_order=second_order)
             curve["coefficients"][method] = results[method].coefficients
-        if "PL" in methods and "AL" in results:
-            curve["coefficients"]["PL"] = results["AL"].pixel_coefficients[model.n_pixels // 2]
         curve["relinearize"] = int(relinearize)
     curve["planet_contrast"] = {m: r.planet_flux for m, r in results.items()}
-    if fa_planet and "PL" in methods:  # PL is the AL solve's centre pixel (see estimate_curve)
-        curve["planet_contrast"]["PL"] = float(results["AL"].planet_flux_per_pixel.reshape(-1)[model.n_pixels // 2])
+    if "PL" in methods:  # PL is the (last) AL solve's centre pixel (see estimate_curve)
+        centre = model.n_pixels // 2
+        curve["coefficients"]["PL"] = results["AL"].pixel_coefficients[centre]
+        if fa_planet:
+            curve["planet_contrast"]["PL"] = float(results["AL"].planet_flux_per_pixel.reshape(-1)[centre])
     curve["true_coefficients"] = setups.true_coefficients(ncpa, zernikes, fourier)
     curve["labels"] = setups.basis_labels(zernikes, fourier)
     curve["control_radius"] = bench.source.ao.control_radius
