@@ -269,9 +269,9 @@ class Stream:
         self.dtype = layout.DATATYPES[h.datatype]
         self.ring = int(h.CBsize)
         self._data = np.ndarray(self.shape, self.dtype, buffer=mm, offset=sec.data)
-        self._cb_data = (np.ndarray((self.ring,) + self.shape, self.dtype, buffer=mm,
-                                    offset=sec.cb_data) if self.ring else None)
-        self._cb_slots = list(self._cb_data) if self.ring else []   # one view per ring slot
+        cb_data = (np.ndarray((self.ring,) + self.shape, self.dtype, buffer=mm,
+                              offset=sec.cb_data) if self.ring else ())
+        self._cb_slots = list(cb_data)                        # one numpy view per ring slot
         self._read_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_read_pid)
         self._write_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_write_pid)
         self.keywords = Keywords((layout.Keyword * h.NBkw).from_buffer(mm, sec.keywords),
@@ -382,7 +382,7 @@ class Stream:
         """Unmap the stream (the file stays)."""
         if self._mm is None:
             return
-        self._hdr = self._data = self._cb_data = self._base = None
+        self._hdr = self._data = self._base = None
         self._cb_slots = []
         self._read_pid = self._write_pid = None
         self.keywords = None
