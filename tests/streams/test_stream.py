@@ -118,6 +118,27 @@ def test_bad_write_leaves_stream_unchanged(shm):
     s.close()
 
 
+def test_ring_copy_is_checked_against_the_head_read_before_it(shm):
+    """The seqlock check after a ring copy: nothing written since the head was read, the copy
+    stands; the head moved, it is read again and the copy stands only while its slot was not
+    reused; the write flag set, the copy is refused."""
+    s = Stream.create("seqlock", shape=(2,), ring=2)
+    out = np.empty(2, np.float32)
+    s.write(frame((2,), 1))
+    head = s._head()
+    assert s._copy_slot(head[0], out, head).cnt0 == 1
+    s.write(frame((2,), 2))                       # a newer frame in the other slot
+    assert s._copy_slot(head[0], out, head).cnt0 == 1 and out.tolist() == [1, 1]
+    s.write(frame((2,), 3))                       # the ring came round: the slot now holds 3
+    assert s._copy_slot(head[0], out, head) is None
+    head = s._head()
+    s.header.write = 1                            # a write begun since the head was read
+    assert s._copy_slot(head[0], out, head) is None
+    s.header.write = 0
+    assert s._copy_slot(head[0], out, head).cnt0 == 3 and out.tolist() == [3, 3]
+    s.close()
+
+
 def test_stuck_write_flag_is_never_returned(shm):
     s = Stream.create("stuck", shape=(4,), ring=4)
     r = s.reader()
@@ -219,9 +240,11 @@ def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, value_word
     """ImageStreamIO's rule: each write posts every semaphore whose value is below 10 and puts
     the writer's PID in its semWritePID; one at the cap is not posted. A C reader waiting on a
     fixed index it never claimed is woken too."""
-    monkeypatch.setattr(semaphore, "VALUE_WORD_IS_COUNT",
-                        value_word and semaphore.VALUE_WORD_IS_COUNT)
+    if value_word and not semaphore.VALUE_WORD_IS_COUNT:
+        pytest.skip("this libc's sem_t does not keep the count in its first word")
+    monkeypatch.setattr(semaphore, "VALUE_WORD_IS_COUNT", value_word)
     s = Stream.create("posts", shape=(2,), semaphores=3)
+    assert (s._sem_array._words is not None) == value_word      # the path this case names
     r = s.reader()
     zeros = np.zeros(2, np.float32)
     for k in range(1, 13):
