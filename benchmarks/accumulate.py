@@ -19,13 +19,12 @@ import rtfa
 from rtfa.optics import PerfectCoronagraph, PupilGrid, circular_aperture, zernike_basis
 
 SEARCH_MODES = {4: range(43, 47), 5: range(42, 47), 14: range(37, 51), 21: range(30, 51)}
-STAR, REGION_CENTER, SIZE = (32.0, 32.0), (32, 39), 13
 
 
 def make_model(n):
     grid = PupilGrid(n, 8.0)
     pupil = circular_aperture(grid)
-    model = rtfa.InstrumentModel(pupil, 8.0, 1.6e-6, 2.0, (64, 64), STAR, REGION_CENTER, SIZE, 2, 4.0e11)
+    model = rtfa.InstrumentModel(pupil, 8.0, 1.6e-6, 2.0, (64, 64), (32.0, 32.0), (32, 39), 13, 2, 4.0e11)
     return grid, pupil, model
 
 
@@ -41,15 +40,17 @@ def interleaved(functions, calls):
     return [(float(np.min(s)), float(np.median(s))) for s in samples]
 
 
-def straightforward_fields(pupil, basis, coronagraph, phase, pad=4):
+def straightforward_fields(model, basis, coronagraph, phase, pad=4):
     """Reference implementation: one padded FFT per field (K + 1 of them), then extraction."""
+    pupil = model.pupil
     n = pupil.shape[0]
     size = pad * n
     carrier = pupil * np.exp(1j * phase)
     # fftshift puts zero frequency at (size/2, size/2); at 4x padding there are 4 samples per
-    # lambda/D, so every other one gives 2 px per lambda/D with the star at subsampled index n.
-    rows = slice(n + REGION_CENTER[0] - SIZE // 2 - int(STAR[0]), n + REGION_CENTER[0] + SIZE // 2 + 1 - int(STAR[0]))
-    cols = slice(n + REGION_CENTER[1] - SIZE // 2 - int(STAR[1]), n + REGION_CENTER[1] + SIZE // 2 + 1 - int(STAR[1]))
+    # lambda/D, so every other one gives 2 px per lambda/D with the star at subsampled index n:
+    # the search box is model.region shifted by n - star_pixel.
+    rows, cols = (slice(box.start + n - int(star), box.stop + n - int(star))
+                  for box, star in zip(model.region, model.star_pixel))
     out = []
     for mode in (np.ones_like(phase), *basis):
         padded = np.zeros((size, size), complex)
@@ -76,8 +77,8 @@ def bench_add(rng):
         frame = rng.uniform(0, 1e6, (64, 64))
         for k, modes in SEARCH_MODES.items():
             basis = zernike_basis(grid, modes)
-            naive = straightforward_fields(pupil, basis, coronagraph, phase)
-            (naive_min, _), = interleaved([lambda: straightforward_fields(pupil, basis, coronagraph, phase)], 10)
+            naive = straightforward_fields(model, basis, coronagraph, phase)
+            (naive_min, _), = interleaved([lambda: straightforward_fields(model, basis, coronagraph, phase)], 10)
             for form in ("phase", "complex"):
                 acc = rtfa.Accumulator(model, basis, form=form, max_frames=100)
                 mismatch = same_intensities(acc.fields.compute(phase), naive)
