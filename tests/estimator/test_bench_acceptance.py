@@ -11,7 +11,7 @@ import pytest
 import rtfa
 from simulators import (AOConfig, Bench, BenchConfig, CameraConfig, NCPAConfig, WFSConfig, ncpa_preset,
                         planet_preset)
-from rtfa.optics import zernike_basis
+from rtfa.optics import strehl_from_pupil, zernike_basis
 
 from conftest import relative_error
 
@@ -24,18 +24,17 @@ def record(config: BenchConfig, frames: int):
     """Run the bench; drop the first ``lag_frames`` frames (the AO has not acted on them yet)."""
     bench = Bench(config)
     steps = [bench.step() for _ in range(frames + config.ao.lag_frames)][config.ao.lag_frames:]
-    pupil = bench.pupil
-    strehl = np.mean([np.abs(np.sum(pupil * np.exp(1j * s.true_phase))) ** 2 / np.sum(pupil) ** 2 for s in steps])
+    pupil, true_phase = bench.pupil, np.array([s.true_phase for s in steps])
     optics = config.optics
     model = rtfa.InstrumentModel(pupil, optics.pupil_diameter, optics.wavelength, optics.pixels_per_lambda_over_d,
                                  optics.camera_shape, optics.star_pixel, REGION_CENTER, REGION_SIZE,
                                  optics.coronagraph_order, bench.star_photons_per_frame)
     return {
         "bench": bench, "model": model, "basis": zernike_basis(bench.camera.grid, MODES),
-        "true_phase": np.array([s.true_phase for s in steps]),
+        "true_phase": true_phase,
         "measured": np.array([s.measured_phase for s in steps]),
         "images": np.array([s.image for s in steps]),
-        "strehl": float(strehl),
+        "strehl": float(strehl_from_pupil(true_phase, pupil).mean()),
         "truth": config.ncpa.scale * np.array([c for _, c in config.ncpa.zernike]),
     }
 
