@@ -24,7 +24,8 @@ weighting=False, max_frames=1000, operating_point=None)``
 ``estimate(model, basis, wfs_phases, frames, method="joint", planet=None, relinearize=0,
 **accumulator_options)``
     Batch wrapper; ``relinearize`` extra passes linearise about the previous estimate.
-``Integrator(wavelength, gain=0.8, leak=0.0, stroke_limit=None, batch_frames=150, projection=None)``
+``Integrator(wavelength, gain=0.8, leak=0.0, stroke_limit=None, batch_frames=150, projection=None,
+step_limit=None)``
     ``.update(estimate, accumulator=None) -> command`` adds +g phi_hat / k (the DM's OPD enters
     the wavefront with a minus sign, ``rtfa.optics.DM_SIGN``); ``.command``, ``.reset()`` /
     ``.zero()``, ``.batch_ready(acc)``, ``.clipped_fraction``; gain and leak are settable.

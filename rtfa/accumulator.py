@@ -33,7 +33,7 @@ def _check_operating_point(value, n_modes: int) -> np.ndarray:
     if value is None:
         return np.zeros(n_modes)
     arr = np.asarray(value)
-    if arr.shape != (n_modes,) or not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+    if arr.shape != (n_modes,) or arr.dtype.kind not in "fiu":  # the real-number test of _check_real_map
         raise ValueError(f"operating_point must be ({n_modes},) real coefficients in rad (one per basis mode), "
                          f"got shape {arr.shape} dtype {arr.dtype}")
     if not np.all(np.isfinite(arr)):
