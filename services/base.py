@@ -90,6 +90,14 @@ class Logger:
         self.log("INFO", message)
 
 
+TMPFS = "/dev/shm"
+
+
+def writable_tmpfs() -> str | None:
+    """``/dev/shm`` when it exists and this user may write there, else None."""
+    return TMPFS if os.path.isdir(TMPFS) and os.access(TMPFS, os.W_OK) else None
+
+
 def default_run_dir() -> str:
     """$XDG_RUNTIME_DIR/rtfa, else /dev/shm/rtfa-<uid> (tmpfs), else /tmp/rtfa-<uid>.
 
@@ -98,9 +106,7 @@ def default_run_dir() -> str:
     xdg = os.environ.get("XDG_RUNTIME_DIR")
     if xdg and os.path.isdir(xdg):
         return os.path.join(xdg, "rtfa")
-    if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK):
-        return f"/dev/shm/rtfa-{os.getuid()}"
-    return f"/tmp/rtfa-{os.getuid()}"
+    return os.path.join(writable_tmpfs() or "/tmp", f"rtfa-{os.getuid()}")
 
 
 def run_dir_of(config) -> str:
@@ -457,8 +463,9 @@ def run_service(cls, config_path, overrides, instance) -> int:
     except ConfigError as exc:
         log.error(f"config: {exc}")
         return 2
-    for line in settings_lines(config) if config.run.log_settings else ():
-        log.info(f"setting {line}")
+    if config.run.log_settings:
+        for line in settings_lines(config):
+            log.info(f"setting {line}")
     if config.streams.dir:
         os.environ["MILK_SHM_DIR"] = config.streams.dir
     limit_threads(config)

@@ -18,13 +18,12 @@ import time
 
 from streams import Stream
 
-from .base import read_status, run_dir_of
+from .base import read_status, run_dir_of, writable_tmpfs
 from .config import PROGRESS_KEYWORD, channel_name, load
 from .report import summarise, write_report
 from .supervisor import Supervisor
 
 STALL_TIMEOUT_S = 60.0
-TMPFS = "/dev/shm"
 PROGRESS_PERIOD_S = 1.0
 
 
@@ -82,8 +81,7 @@ def _private_overrides(config, root: str, frames: int) -> list[str]:
 
 def private_root() -> str:
     """A new private directory for one job: under /dev/shm (tmpfs) when writable, else $TMPDIR."""
-    where = TMPFS if os.path.isdir(TMPFS) and os.access(TMPFS, os.W_OK) else None
-    return tempfile.mkdtemp(prefix="rtfa-run-", dir=where)
+    return tempfile.mkdtemp(prefix="rtfa-run-", dir=writable_tmpfs())
 
 
 def _raise_interrupt(*_args):

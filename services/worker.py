@@ -569,13 +569,18 @@ class Worker(Service):
                         f"command {'present' if 'command' in arrays else 'absent'}")
 
     def status(self) -> dict:
-        return {**self.counters, "loop_state": "closed" if self.loop_closed else "open",
+        return {**self.counters, "loop_state": self.loop_state,
                 "frame": self.last_frame, "restored": self.restored,
                 "accumulated": self.accumulator.frames, "solve_ms": self.solve_ms, **self.settings,
                 "solver_cpu_s": None if self._solver is None else self._solver.cpu_s,
                 "latency_p50_us": self.latency.percentile_us(50),
                 "latency_p99_us": self.latency.percentile_us(99),
                 "estimate_coefficients": [float(c) for c in self.last_coefficients]}
+
+    @property
+    def loop_state(self) -> str:
+        """``closed`` or ``open``: the observatories' ``loop_state``."""
+        return "closed" if self.loop_closed else "open"
 
     def telemetry_messages(self) -> dict[str, dict]:
         """state: loop state and live settings; estimate: the last applied estimate
@@ -597,7 +602,7 @@ class Worker(Service):
         if command is None:
             command = np.zeros(self.command_shape)
         return {
-            "state": {"loop_state": "closed" if self.loop_closed else "open", **self.settings},
+            "state": {"loop_state": self.loop_state, **self.settings},
             "estimate": {"updates": c["updates"], "coefficients": self.last_coefficients,
                          "phi_rms": self.last_estimate_rms, "residual_rms": self.last_residual,
                          "condition": self.last_condition, "method": self.last_method,
