@@ -1,6 +1,8 @@
 """Single-process behaviour: writing, reading, the ring, keywords, slots, errors."""
 import os
+import threading
 import time
+import types
 
 import numpy as np
 import pytest
@@ -260,4 +262,37 @@ def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, value_word
     assert fixed.wait(0.5) and s.writer_pids()[2] == os.getpid()
     assert s.semaphore_values() == [10, 10, 0]
     r.close()
+    s.close()
+
+
+@pytest.mark.parametrize("ring", [0, 4])
+def test_spinning_reader_takes_a_frame_without_the_semaphore(shm, ring):
+    """read(spin=S) polls cnt0 for up to S s: a frame written meanwhile is returned without
+    sleeping on the semaphore."""
+    s = Stream.create("spin", shape=(2,), ring=ring)
+    r = s.reader()
+
+    def no_wait(timeout):
+        raise AssertionError("the spinning reader slept on its semaphore")
+
+    r._sem = types.SimpleNamespace(wait=no_wait)
+    writer = threading.Timer(0.05, s.write, args=(frame((2,), 5),))
+    writer.start()
+    got, info = r.read(timeout=10.0, spin=5.0)
+    writer.join()
+    assert info.cnt0 == 1 and got.tolist() == [5, 5]
+    r.close()
+    s.close()
+
+
+def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm):
+    s = Stream.create("forked", shape=(2,), semaphores=2)
+    pid = os.fork()
+    if pid == 0:
+        try:
+            s.write(np.zeros(2, np.float32))
+        finally:
+            os._exit(0)
+    os.waitpid(pid, 0)
+    assert s.cnt0 == 1 and s.writer_pids() == [pid, pid]
     s.close()
