@@ -166,6 +166,20 @@ def test_relinearize_removes_the_truncation_bias(model, basis, run):
     assert relative_error(again.coefficients, TRUE_A) < 1e-3
 
 
+def test_estimate_starts_from_a_given_operating_point(model, basis, run):
+    """estimate(..., operating_point=a0) is the accumulator linearised about a0 (the first pass's
+    point), and relinearize=1 from it is the second pass about the first's estimate."""
+    residuals, images = run
+    point = 0.9 * TRUE_A
+    first = accumulate(model, basis, run, frames=100, operating_point=point).solve("AL")
+    given = rtfa.estimate(model, basis, residuals[:100], images[:100], method="AL", operating_point=point)
+    np.testing.assert_array_equal(given.coefficients, first.coefficients)
+    second = accumulate(model, basis, run, frames=100, operating_point=first.coefficients).solve("AL")
+    again = rtfa.estimate(model, basis, residuals[:100], images[:100], method="AL", operating_point=point,
+                          relinearize=1)
+    np.testing.assert_array_equal(again.coefficients, second.coefficients)
+
+
 def fresh_solve(model, basis, run, frames, method, **options):
     return accumulate(model, basis, run, frames=frames, **options).solve(method)
 
