@@ -195,6 +195,8 @@ class ControlServer(SocketOwner):
     ``requests`` and ``errors`` count handled requests and error replies.
     """
 
+    _linger = None   # the reply to a last request (shutdown) still goes out on close
+
     def __init__(self, address: str, target: Controllable, curve: CurveConfig | None = None):
         if not isinstance(target, Controllable):
             missing = [n for n in ("settable", "control_status", "control_loop", "control_set",

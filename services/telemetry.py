@@ -184,13 +184,19 @@ def bind(socket: zmq.Socket, address: str, curve: CurveConfig | None) -> str:
 
 # ----------------------------------------------------------------------------- publishing
 class SocketOwner:
-    """Owns one ZeroMQ socket ``self._socket``: ``close()`` discards what is queued; a context manager."""
+    """Owns one ZeroMQ socket ``self._socket``; a context manager.
+
+    ``close()`` discards what is still queued (``_linger = 0``); a subclass whose last messages
+    must still go out (a control reply to ``shutdown``) sets ``_linger = None``: the socket's
+    own LINGER.
+    """
 
     _socket: zmq.Socket
+    _linger: int | None = 0
 
     def close(self) -> None:
         if not self._socket.closed:
-            self._socket.close(0)
+            self._socket.close(self._linger)
 
     def __enter__(self):
         return self
@@ -279,7 +285,6 @@ class TelemetryPublisher(SocketOwner):
                 self._socket.recv(zmq.NOBLOCK)
         except zmq.Again:
             pass
-
 
 
 class Throttle:
@@ -399,4 +404,3 @@ class TelemetrySubscriber(SocketOwner):
             self.missed += body["seq"] - last - 1
         self._last_seq[key] = body["seq"]
         return body
-
