@@ -31,6 +31,9 @@ VARIANTS = {
     "weak-ncpa": {"form": "phase", "second_order": True, "scale": 0.1, "relinearize": 0},
     "relinearized": {"form": "complex", "second_order": False, "scale": 1.0, "relinearize": 2},
 }
+FIRST_PASS_OF = {"paper": "relinearized"}
+"""Variants not run on their own: the first pass of another variant's run (the same seed, model
+and frames, the variant differing only in ``relinearize``)."""
 PAPER_PLANET_RATIO = 0.99964
 REPORTED = "relinearized"
 """The variant behind the top-level summary keys: the paper's model and NCPA, with the model's
@@ -48,10 +51,16 @@ FULL = {"frames": 500, "strehl": 0.55, "planet_contrast": 1e-6, "pupil_samples":
 QUICK = {**FULL, "frames": 300}
 
 
+def _run_variants():
+    """The variants that run a task, in :data:`VARIANTS` order."""
+    return [name for name in VARIANTS if name not in FIRST_PASS_OF]
+
+
 def plan(params, seed):
     ncpa = ncpa_preset("z43-46")
     tasks = []
-    for name, variant in VARIANTS.items():
+    for name in _run_variants():
+        variant = VARIANTS[name]
         kwargs = dict(seed=seed, strehl=params["strehl"],
                       ncpa=NCPAConfig(zernike=ncpa.zernike, scale=variant["scale"]),
                       zernikes=setups.CONTROL_ZERNIKES, planet_contrast=params["planet_contrast"], fa_planet=True,
@@ -64,7 +73,9 @@ def plan(params, seed):
 
 def summarize(params, results, folder):
     method = params["method"]
-    runs = dict(zip(VARIANTS, results))
+    ran = dict(zip(_run_variants(), results))
+    runs = {name: {**ran[FIRST_PASS_OF[name]], **ran[FIRST_PASS_OF[name]]["first_pass"]} if name in FIRST_PASS_OF
+            else ran[name] for name in VARIANTS}
     summary = {"variants": {}}
     for name, run in runs.items():
         true = np.asarray(run["true_coefficients"])

@@ -25,6 +25,18 @@ def _bench_and_basis(seed, strehl, ncpa, zernikes, fourier, planet_contrast, pup
     return config, bench, model, basis
 
 
+def _read_off(results, methods, fa_planet: bool, centre: int):
+    """({method: coefficients}, {method: planet contrast}) of the final EstimateResults; PL is the
+    AL solve's centre pixel (see :func:`experiments.loops.estimate_curve`), its planet contrast
+    only with the FA planet column."""
+    coefficients = {m: results["AL"].pixel_coefficients[centre] if m == "PL" else results[m].coefficients
+                    for m in methods}
+    contrast = {m: r.planet_flux for m, r in results.items()}
+    if fa_planet and "PL" in methods:
+        contrast["PL"] = float(results["AL"].planet_flux_per_pixel.reshape(-1)[centre])
+    return coefficients, contrast
+
+
 def run_estimate_curve(*, seed: int, strehl: float, ncpa, zernikes, fourier=(), planet_contrast=None,
                        fa_planet: bool = True, form: str = "phase", second_order: bool = False, frames: int = 500,
                        checkpoint: int = 25, methods=CURVE_METHODS, pupil_samples: int = 64, wfs=None,
@@ -38,8 +50,9 @@ def run_estimate_curve(*, seed: int, strehl: float, ncpa, zernikes, fourier=(), 
     ``relinearize`` > 0: the same frames (kept from the first pass) are re-accumulated that many
     times with the model linearised about the previous estimate (:func:`rtfa.estimate`'s
     Gauss-Newton passes), AL and joint each about their own estimate, PL read off the AL pass;
-    ``coefficients`` and ``planet_contrast`` are then the last pass's, ``coefficients_first_pass``
-    the paper's one-pass estimate, and the curve (``variance``) stays the first pass's.
+    ``coefficients`` and ``planet_contrast`` are then the last pass's, ``first_pass`` holds the
+    paper's one-pass ``coefficients`` and ``planet_contrast``, and the curve (``variance``) stays
+    the first pass's.
     """
     config, bench, model, basis = _bench_and_basis(seed, strehl, ncpa, zernikes, fourier, planet_contrast,
                                                    pupil_samples, close_at_frame=0, wfs=wfs)
@@ -49,21 +62,15 @@ def run_estimate_curve(*, seed: int, strehl: float, ncpa, zernikes, fourier=(), 
     curve = estimate_curve(bench, accumulator, frames, checkpoint, methods, skip=config.ao.lag_frames,
                            progress=progress, keep_frames=relinearize > 0)
     results = curve.pop("results")
+    centre = model.n_pixels // 2
+    curve["coefficients"], curve["planet_contrast"] = _read_off(results, methods, fa_planet, centre)
     if relinearize:
         phases, images = curve.pop("wfs_phases"), curve.pop("images")
-        curve["coefficients_first_pass"] = dict(curve["coefficients"])
-        for method, first in list(results.items()):
-            results[method] = estimate(model, basis, phases, images, method=method, planet=planet,
-                                       relinearize=relinearize - 1, operating_point=first.coefficients, form=form,
-                                       second_order=second_order)
-            curve["coefficients"][method] = results[method].coefficients
-        curve["relinearize"] = int(relinearize)
-    curve["planet_contrast"] = {m: r.planet_flux for m, r in results.items()}
-    if "PL" in methods:  # PL is the (last) AL solve's centre pixel (see estimate_curve)
-        centre = model.n_pixels // 2
-        curve["coefficients"]["PL"] = results["AL"].pixel_coefficients[centre]
-        if fa_planet:
-            curve["planet_contrast"]["PL"] = float(results["AL"].planet_flux_per_pixel.reshape(-1)[centre])
+        curve["first_pass"] = {"coefficients": curve["coefficients"], "planet_contrast": curve["planet_contrast"]}
+        results = {m: estimate(model, basis, phases, images, method=m, planet=planet, relinearize=relinearize - 1,
+                               operating_point=first.coefficients, form=form, second_order=second_order)
+                   for m, first in results.items()}
+        curve["coefficients"], curve["planet_contrast"] = _read_off(results, methods, fa_planet, centre)
     curve["true_coefficients"] = setups.true_coefficients(ncpa, zernikes, fourier)
     curve["labels"] = setups.basis_labels(zernikes, fourier)
     curve["control_radius"] = bench.source.ao.control_radius

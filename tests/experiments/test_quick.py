@@ -106,6 +106,16 @@ def test_control_recovers_the_planet_within_two_percent_and_the_coefficients(qui
     assert abs(paper["planet_flux_ratio"] - 1) > 0.5
 
 
+def test_control_reads_the_one_pass_variant_off_the_relinearized_run():
+    from experiments import control
+
+    for name, run in control.FIRST_PASS_OF.items():
+        assert control.VARIANTS[run]["relinearize"] > 0
+        assert control.VARIANTS[name] == {**control.VARIANTS[run], "relinearize": 0}, name
+    tasks = control.plan(control.QUICK, seed=3)
+    assert [t.label for t in tasks] == [f"control-{n}" for n in control.VARIANTS if n not in control.FIRST_PASS_OF]
+
+
 def test_more_search_functions_converge_more_slowly(quick_all):
     sweep = {c["search_functions"]: c for c in quick_all[2]["convergence"]["sweeps"]["search_functions"]}
     few, many = sweep[4]["methods"]["AL"], sweep[13]["methods"]["AL"]
