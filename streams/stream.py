@@ -462,13 +462,10 @@ class Stream:
                              f"{self.dtype}; got shape {arr.shape} dtype {arr.dtype}")
         hB, hI, hQ, hq = self._hB, self._hI, self._hQ, self._hq
         old_cnt0 = hQ[_CNT0]
-        if cnt0 is None:
-            new_cnt0 = old_cnt0 + 1
-        else:
-            new_cnt0 = int(cnt0)
-            if not old_cnt0 < new_cnt0 < 2**64:
-                raise ValueError(f"stream '{self.name}': cnt0 must increase, it is {old_cnt0} "
-                                 f"and {new_cnt0} was given (at most 2**64 - 1)")
+        new_cnt0 = old_cnt0 + 1 if cnt0 is None else int(cnt0)
+        if not old_cnt0 < new_cnt0 < 2**64:   # checked before the write flag is raised
+            raise ValueError(f"stream '{self.name}': cnt0 must increase, it is {old_cnt0} "
+                             f"and the next would be {new_cnt0} (at most 2**64 - 1)")
         a_sec, a_nsec = divmod(_now_ns() if atime is None else _time_to_ns(atime), _NS)
         ring = self.ring
         hB[_WRITE] = 1

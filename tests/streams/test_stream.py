@@ -87,6 +87,14 @@ def test_explicit_cnt0_is_carried(shm):
     with pytest.raises(ValueError, match=r"at most 2\*\*64 - 1"):
         s.write(frame((2, 2), 0), cnt0=2**64)
     assert s.cnt0 == 1005
+    s.write(frame((2, 2), 0), cnt0=2**64 - 1)       # the counter's last value
+    with pytest.raises(ValueError, match=r"at most 2\*\*64 - 1"):
+        s.write(frame((2, 2), 1))                  # no room for +1: refused before anything
+    assert s.cnt0 == 2**64 - 1
+    assert r.read(1.0)[1].cnt0 == 2**64 - 1
+    with pytest.raises(TimeoutError):              # nothing half-written reaches a reader
+        r.read(0.2)
+    assert r.latest()[1].cnt0 == 2**64 - 1          # and the write flag is down (no torn state)
     r.close()
     s.close()
 
