@@ -65,10 +65,10 @@ def _reduction_at(run, exposures_total, start):
 def summarize(params, results, folder):
     table = {}
     for (label, magnitude, weighted, method, frames), run in zip(_runs(params), results):
+        checkpoints = [c for c in params["checkpoints"] if c <= frames] or [frames]  # a shorter run: its end
         table[label] = {"magnitude_I": magnitude, "weighting": weighted, "method": method, "frames": frames,
                         "star_photons_per_frame": run["star_photons_per_frame"],
-                        "variance_reduction": {str(c): _reduction_at(run, c, params["start"])
-                                               for c in [c for c in params["checkpoints"] if c <= frames] or [frames]},
+                        "variance_reduction": {str(c): _reduction_at(run, c, params["start"]) for c in checkpoints},
                         "variance_per_update": run["variance"], "exposures": run["exposures"]}
     summary = {"runs": table, "star_flux_I0_photons_per_ms_m2": star_flux_from_i_magnitude(0.0)}
     files = figures.loop_history(folder, "noise", {label: run for (label, *_), run in zip(_runs(params), results)},
