@@ -93,6 +93,8 @@ def test_control_recovers_the_planet_within_two_percent_and_the_coefficients(qui
     assert control["reported_variant"] == "relinearized" and "truncation error" in control["reported_variant_why"]
     assert control["variants"]["relinearized"]["scale"] == 1.0 and control["variants"]["relinearized"]["form"] == "complex"
     assert control["planet_flux_ratio"] == pytest.approx(1.0, abs=0.02)
+    assert control["planet_flux_ratio"] == pytest.approx(0.99964, rel=0.01)
+    assert control["reproduces_paper_within_1pct"] is True
     for method, ratio in control["variants"]["relinearized"]["planet_flux_ratio_by_method"].items():
         assert ratio == pytest.approx(1.0, abs=0.02), method
     assert control["variants"]["weak-ncpa"]["planet_flux_ratio"] == pytest.approx(1.0, abs=0.02)
