@@ -454,7 +454,8 @@ class Stream:
             adding 1, e.g. to carry a camera's hardware frame number.
         """
         if self._sem_array is None:
-            raise StreamError(f"stream '{self.name}' is a legacy {self.version} stream: "
+            raise StreamError(f"stream '{self.name}' is closed" if self._mm is None else
+                              f"stream '{self.name}' is a legacy {self.version} stream: "
                               "read-only support")
         arr = frame if type(frame) is np.ndarray else np.asarray(frame)
         if arr.shape != self.shape or arr.dtype != self.dtype:

@@ -304,3 +304,10 @@ def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm):
     os.waitpid(pid, 0)
     assert s.cnt0 == 1 and s.writer_pids() == [pid, pid]
     s.close()
+
+
+def test_writing_a_closed_stream_says_it_is_closed(shm):
+    s = Stream.create("shut", shape=(2, 2), ring=4)
+    s.close()
+    with pytest.raises(StreamError, match="stream 'shut' is closed"):
+        s.write(frame((2, 2), 0))
