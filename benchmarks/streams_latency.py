@@ -8,7 +8,9 @@
    stamps atime = CLOCK_REALTIME just before ``write``; the reader subtracts it from
    CLOCK_REALTIME when ``read`` returns. For the blocking reader and the spinning one, each next
    to the floor of the same hand-off done with bare semaphores (no stream code: one ctypes
-   sem_post, one sem_timedwait or a poll of a counter), and the ratio of the p50s.
+   sem_post, one sem_timedwait or a poll of a counter), and the ratio of the p50s; then the
+   anticipating reader (``read(anticipate=...)``: asleep except around each expected frame).
+   Each reader reports the CPU it used (process time / wall time).
 3. Maximum sustained rate with one reader, per ring depth: a run passes when the reader got
    every frame written, in order (cnt0 + 1 each time) and lost none. The free-running writer is
    tried first; when it loses frames the rate is bisected between a passing and a failing one.
@@ -38,10 +40,13 @@ from streams import semaphore  # noqa: E402
 SHAPE = (64, 64)
 _NS = 1_000_000_000
 FIFO_ENV = "STREAMS_BENCH_READER_FIFO"      # --fifo, passed on to the reader processes
+CPU_ENV = "STREAMS_BENCH_READER_CPU"        # --cpus, the readers' CPU
 
 
 def reader_priority() -> None:
-    """Put this reader process SCHED_FIFO when --fifo asked for it."""
+    """Pin this reader process (--cpus) and put it SCHED_FIFO (--fifo) when asked."""
+    if os.environ.get(CPU_ENV):
+        os.sched_setaffinity(0, {int(os.environ[CPU_ENV])})
     prio = int(os.environ.get(FIFO_ENV, "0"))
     if prio:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
@@ -147,7 +152,7 @@ def cold(label: str, fn, samples: int = 1000, before=None) -> None:
 
 
 # ---------------------------------------------------------------- 2. latency
-def reader_main(name: str, frames: int, spin: float, keep_latency: bool):
+def reader_main(name: str, frames: int, spin: float, anticipate: float, keep_latency: bool):
     reader_priority()
     r = Stream.open(name).reader()
     out = np.empty(SHAPE, np.float32)
@@ -156,9 +161,10 @@ def reader_main(name: str, frames: int, spin: float, keep_latency: bool):
     n = disorder = 0
     last = None
     clock = time.clock_gettime_ns
+    cpu0, wall0 = time.process_time(), time.monotonic()
     while n < frames:
         try:
-            _, info = r.read(timeout=1.0, out=out, spin=spin)
+            _, info = r.read(timeout=1.0, out=out, spin=spin, anticipate=anticipate)
         except TimeoutError:
             break
         if keep_latency:
@@ -167,13 +173,15 @@ def reader_main(name: str, frames: int, spin: float, keep_latency: bool):
             disorder += 1                     # a frame out of order (skips are in lost)
         last = info.cnt0
         n += 1
-    print(json.dumps({"n": n, "lost": r.lost, "disorder": disorder,
+    cpu = (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)
+    print(json.dumps({"n": n, "lost": r.lost, "disorder": disorder, "cpu": cpu,
                       "lat_ns": lat[:n].tolist()}), flush=True)
 
 
-def start_reader(name, frames, spin, keep_latency):
+def start_reader(name, frames, spin, anticipate, keep_latency):
     proc = subprocess.Popen([sys.executable, __file__, "--reader", name, str(frames), str(spin),
-                             str(int(keep_latency))], stdout=subprocess.PIPE, text=True)
+                             str(anticipate), str(int(keep_latency))], stdout=subprocess.PIPE,
+                            text=True)
     assert proc.stdout.readline().strip() == "ready"
     return proc
 
@@ -199,10 +207,10 @@ def pace(rate: float, seconds: float | None, frames: int, step):
     return n, (time.monotonic_ns() - t0) / 1e9
 
 
-def run_stream(name, frames, rate, seconds, ring, spin, keep_latency):
+def run_stream(name, frames, rate, seconds, ring, spin, keep_latency, anticipate=0.0):
     """One writer here, one reader process; returns (written, elapsed s, reader's report)."""
     s = Stream.create(name, SHAPE, "float32", ring=ring)
-    proc = start_reader(name, frames, spin, keep_latency)
+    proc = start_reader(name, frames, spin, anticipate, keep_latency)
     frame = np.zeros(SHAPE, np.float32)
     clock = time.clock_gettime_ns
 
@@ -282,10 +290,18 @@ def latency(args):
         written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, spin,
                                      True)
         print(f"  Stream -> Reader, {got['n']} of {written} received, {got['lost']} lost, "
-              f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}")
+              f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}  "
+              f"reader CPU {got['cpu']:.0%}")
         if floor.size and got["n"]:
             print(f"  p50 ratio stream / bare: "
                   f"{np.median(got['lat_ns']) / np.median(floor):.2f}")
+    print(f"\nlatency, {SHAPE[0]}x{SHAPE[1]} float32 at {args.rate:.0f} Hz, reader anticipating "
+          f"(asleep until {args.anticipate * 1e6:g} us before each expected frame) ({load()}):")
+    written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, 0.0, True,
+                                 anticipate=args.anticipate)
+    print(f"  Stream -> Reader, {got['n']} of {written} received, {got['lost']} lost, "
+          f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}  "
+          f"reader CPU {got['cpu']:.0%}")
 
 
 # ---------------------------------------------------------------- 3. sustained rate
@@ -328,6 +344,11 @@ def main():
     p.add_argument("--rate", type=float, default=1000.0, help="latency runs' rate (Hz)")
     p.add_argument("--spin", type=float, default=0.002, help="reader spin of the second "
                    "latency run (s); must exceed the frame period to help")
+    p.add_argument("--anticipate", type=float, default=0.0002,
+                   help="margin of the anticipating latency run (s)")
+    p.add_argument("--cpus", default="", metavar="W,R",
+                   help="pin the writer (this process) to CPU W and the readers to CPU R "
+                   "(default: the scheduler places them)")
     p.add_argument("--rings", type=lambda t: [int(x) for x in t.split(",")], default=[64, 1024],
                    help="ring depths of the sustained-rate search")
     p.add_argument("--rate-seconds", type=float, default=3.0, help="length of a rate trial (s)")
@@ -340,13 +361,21 @@ def main():
                    "at SCHED_FIFO would trip the kernel's RT throttling")
     args = p.parse_args()
     os.environ[FIFO_ENV] = str(args.fifo)
+    if args.cpus:
+        writer_cpu, os.environ[CPU_ENV] = args.cpus.split(",")
+        os.sched_setaffinity(0, {int(writer_cpu)})
     skip = set(filter(None, args.skip.split(",")))
-    os.environ["MILK_SHM_DIR"] = tempfile.mkdtemp(prefix="streams-bench-")
+    # On tmpfs, as milk's /milk/shm: a stream file on a disk file system is written back by
+    # the kernel, and each write to a page cleaned meanwhile faults (slower, ms-long stalls).
+    tmpfs = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
+    os.environ["MILK_SHM_DIR"] = tempfile.mkdtemp(prefix="streams-bench-", dir=tmpfs)
     print(f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
           f"{os.cpu_count()} cpus ({platform.processor() or platform.machine()}), "
           f"Python {platform.python_version()}, numpy {np.__version__}, "
           f"semaphore counts read from memory: {semaphore.VALUE_WORD_IS_COUNT}, "
-          f"readers {f'SCHED_FIFO {args.fifo}' if args.fifo else 'normal scheduling'}; "
+          f"readers {f'SCHED_FIFO {args.fifo}' if args.fifo else 'normal scheduling'}, "
+          f"{f'writer/reader pinned to CPUs {args.cpus}' if args.cpus else 'not pinned'}, "
+          f"streams in {os.environ['MILK_SHM_DIR']}; "
           f"{load()}")
     with threadpool_limits(limits=1):
         if "calls" not in skip:
@@ -363,6 +392,7 @@ def main():
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--reader":
-        reader_main(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), bool(int(sys.argv[5])))
+        reader_main(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]),
+                    bool(int(sys.argv[6])))
     else:
         main()

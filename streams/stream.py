@@ -661,6 +661,9 @@ class Reader:
         self._slot = None
         self._checked_out = None   # the last caller buffer found to fit (checked once)
         self._seen_cnt0 = -1       # cnt0 seen by the last attempt to read (spin polls for change)
+        self._last_write_ns = 0    # writetime of the last frame returned (anticipating reads)
+        self._period_ns = 0        # the writer's frame period, running estimate (0: unknown)
+        self._due_ns = 0           # writetime expected of the next frame (0: unknown)
         self._claim_slot()
         self._start_at_current()
 
@@ -673,6 +676,11 @@ class Reader:
     def stream(self) -> Stream:
         """The stream currently followed (replaced after a relink)."""
         return self._stream
+
+    @property
+    def frame_period(self) -> float | None:
+        """The writer's frame period (s) learnt by anticipating reads; None until known."""
+        return self._period_ns / _NS if self._period_ns else None
 
     def _start_at_current(self):
         s = self._stream
@@ -735,13 +743,19 @@ class Reader:
         except Exception:
             pass
 
-    def read(self, timeout: float = 1.0, out: np.ndarray | None = None, spin: float = 0.0):
+    def read(self, timeout: float = 1.0, out: np.ndarray | None = None, spin: float = 0.0,
+             anticipate: float = 0.0):
         """The next unread frame (a copy, or ``out`` filled) and its FrameInfo.
 
         ``spin`` (s) polls the stream that long before sleeping on the semaphore: it trades a
-        busy CPU for a lower wake-up latency. Raises TimeoutError naming the stream and the
-        wait when no frame came within ``timeout`` seconds, StreamChangedError when the stream
-        was re-created with another shape or dtype.
+        busy CPU for a lower wake-up latency. ``anticipate`` (s) does the same only around the
+        next frame's expected time (the last frame's writetime plus the writer's period,
+        estimated from the frames read): the reader sleeps on the semaphore until
+        ``anticipate`` s before it, polls until ``anticipate`` s after it, then sleeps again.
+        A paced writer's frames are then taken at polling latency for ~2 anticipate / period of
+        a CPU (all of it when the period is shorter than 2 anticipate). Raises TimeoutError
+        naming the stream and the wait when no frame came within ``timeout`` seconds,
+        StreamChangedError when the stream was re-created with another shape or dtype.
         """
         if out is None:
             out = np.empty(self.shape, self.dtype)
@@ -749,13 +763,60 @@ class Reader:
             self._checked_out = _output_buffer(self._stream, out)
         info = self._try_read(out)
         if info is None:
-            info = self._wait_and_read(out, timeout, spin)
+            if spin < 0 or anticipate < 0:
+                raise ValueError(f"stream '{self.name}': read(spin={spin!r}, anticipate={anticipate!r}) "
+                                 "needs both >= 0 s")
+            if anticipate:
+                info = self._anticipate_and_read(out, timeout, spin, anticipate)
+            else:
+                info = self._wait_and_read(out, timeout, spin)
+        if anticipate:
+            self._track_period(info)
         if self._pending_lost or self._relinked:
             info.lost = self._pending_lost
             info.relinked = self._relinked
             self._pending_lost = 0
             self._relinked = False
         return out, info
+
+    def _track_period(self, info: FrameInfo) -> None:
+        """Update the writer's period (1/16 running mean of consecutive writetimes) and the
+        next frame's due time, locked to the writer's cadence (1/4 of each frame's offset
+        from its prediction is kept, so one late frame does not shift the next window)."""
+        now = info.writetime_ns
+        step = now - self._last_write_ns
+        self._last_write_ns = now
+        if not (self._due_ns and not info.lost and not info.relinked and 0 < step < _NS):
+            self._due_ns = now + self._period_ns if self._period_ns else 0
+            if not self._period_ns and 0 < step < _NS and not info.lost:
+                self._period_ns = step
+                self._due_ns = now + step
+            return
+        self._period_ns += (step - self._period_ns) // 16
+        self._due_ns += (now - self._due_ns) // 4 + self._period_ns
+
+    def _anticipate_and_read(self, out: np.ndarray, timeout: float, spin: float,
+                             anticipate: float) -> FrameInfo:
+        """Sleep on the semaphore until ``anticipate`` s before the next frame is due, then
+        :meth:`_wait_and_read` polling until ``anticipate`` s after it (at least ``spin`` s)."""
+        deadline = time.monotonic() + timeout
+        window = spin
+        while self._due_ns:
+            due = (self._due_ns - time.clock_gettime_ns(time.CLOCK_REALTIME)) / _NS
+            sleep = min(due - anticipate, deadline - time.monotonic(), RELINK_POLL_S)
+            if sleep <= 0:
+                window = max(spin, due + anticipate)
+                break
+            self._sem.flush()              # the posts of frames already taken by polling
+            info = self._try_read(out)     # one written since the last look
+            if info is None:
+                if self._sem.wait(sleep):
+                    info = self._try_read(out)
+                else:
+                    self._relink_if_recreated()
+            if info is not None:
+                return info
+        return self._wait_and_read(out, max(deadline - time.monotonic(), 0.0), window)
 
     def _wait_and_read(self, out: np.ndarray, timeout: float, spin: float) -> FrameInfo:
         """Poll for ``spin`` s, then sleep on the semaphore until a frame or ``timeout``."""
@@ -848,6 +909,7 @@ class Reader:
         self._stream = new
         self._claim_slot()
         self._skip_margin = 0
+        self._last_write_ns = self._period_ns = self._due_ns = 0
         if new.ring:
             self._next = 1
         else:

@@ -34,6 +34,33 @@ def test_three_readers_get_every_frame_at_1khz_for_10s(shm, spawn, expect_line):
 
 
 @pytest.mark.timeout(60)
+def test_anticipating_reader_gets_every_frame_and_sleeps_between_them(shm, spawn, expect_line):
+    """read(anticipate=A) polls only around each expected frame: every frame of a 200 Hz writer
+    process arrives in order, the period is learnt, and the reader uses a fraction of a CPU
+    (windows of 2 x 0.5 ms per 5 ms frame: ~20%; a spinning reader uses all of one)."""
+    n, rate = 600, 200.0
+    s = Stream.create("ahead", shape=(64, 64), ring=64)
+    r = s.reader()
+    writer = spawn("writer", "ahead", "--rate", rate, "--count", n)
+    expect_line(writer)
+    out = np.empty(r.shape, r.dtype)
+    got, torn = [], 0
+    for i in range(n):
+        frame, info = r.read(timeout=20.0 if i == 0 else 2.0, out=out, anticipate=0.0005)
+        if i == 0:
+            cpu, wall = time.thread_time(), time.monotonic()
+        got.append(info.cnt0)
+        torn += not (frame == info.cnt0).all()
+    used = (time.thread_time() - cpu) / (time.monotonic() - wall)
+    assert got == list(range(1, n + 1)) and r.lost == 0 and torn == 0
+    assert r.frame_period == pytest.approx(1 / rate, rel=0.1)
+    assert used < 0.6
+    writer.wait(timeout=30)
+    r.close()
+    s.close()
+
+
+@pytest.mark.timeout(60)
 def test_paused_reader_loses_nothing_within_ring_and_counts_loss_beyond(
         shm, spawn, expect_line):
     ring = 64

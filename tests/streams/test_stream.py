@@ -293,6 +293,30 @@ def test_spinning_reader_takes_a_frame_without_the_semaphore(shm, ring):
     s.close()
 
 
+def test_anticipating_read_learns_the_period_refuses_negative_margins_and_times_out(shm):
+    """read(anticipate=A) learns the writer's period from the frames' writetimes; a writer that
+    stops still gives a TimeoutError after the whole timeout (never earlier, never stale data)."""
+    s = Stream.create("late", shape=(2,), ring=4)
+    r = s.reader()
+    with pytest.raises(ValueError, match="anticipate"):
+        r.read(timeout=0.1, anticipate=-1e-3)
+    assert r.frame_period is None
+    for i in range(1, 6):
+        s.write(frame((2,), i))
+        got, info = r.read(timeout=1.0, anticipate=1e-3)
+        assert info.cnt0 == i and got.tolist() == [i, i]
+        time.sleep(0.02)
+    assert r.frame_period == pytest.approx(0.02, rel=0.5)
+    start = time.monotonic()
+    with pytest.raises(TimeoutError, match="late"):
+        r.read(timeout=0.3, anticipate=1e-3)
+    assert time.monotonic() - start >= 0.3
+    s.write(frame((2,), 9))
+    assert r.read(timeout=1.0, anticipate=1e-3)[1].cnt0 == 6
+    r.close()
+    s.close()
+
+
 def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm):
     s = Stream.create("forked", shape=(2,), semaphores=2)
     pid = os.fork()
