@@ -416,6 +416,20 @@ def realtime(config, log: Logger) -> None:
         log.notice(f"SCHED_FIFO priority {priority}")
 
 
+def pin_cpus(config, section: str | None, log: Logger) -> None:
+    """Pin this process to ``cpus.<section>`` when set (its threads and children inherit it)."""
+    from .config import cpu_list
+    text = getattr(config.cpus, section, "") if section else ""
+    if not text:
+        return
+    try:
+        os.sched_setaffinity(0, cpu_list(text))
+    except OSError as exc:
+        raise OSError(f"cpus.{section} = {text!r}: {exc.strerror} (this machine allows CPUs "
+                      f"{sorted(os.sched_getaffinity(0))})") from None
+    log.notice(f"pinned to CPUs {text}")
+
+
 def normal_priority() -> None:
     """Put the calling thread back to SCHED_OTHER (heavy work, e.g. a solve, must never
     preempt a real-time frame loop)."""
@@ -469,6 +483,11 @@ def run_service(cls, config_path, overrides, instance) -> int:
     if config.streams.dir:
         os.environ["MILK_SHM_DIR"] = config.streams.dir
     limit_threads(config)
+    try:
+        pin_cpus(config, cls.section, log)
+    except OSError as exc:
+        log.error(f"configure: {exc}")
+        return 2
     realtime(config, log)
     try:
         service = cls(config, instance)

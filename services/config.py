@@ -71,6 +71,43 @@ class RunConfig:
                                     "priority")
 
 
+def cpu_list(text: str) -> set[int]:
+    """The CPUs of a Linux cpu list ("2", "0-3,6"; taskset/cpuset syntax); ValueError if malformed."""
+    cpus = set()
+    for part in text.split(","):
+        first, dash, last = part.strip().partition("-")
+        if not first.isdigit() or (dash and not last.isdigit()):
+            raise ValueError("not a cpu list such as \"2\" or \"0-3,6\"")
+        low, high = int(first), int(last) if dash else int(first)
+        if high < low:
+            raise ValueError(f"the range {part.strip()!r} runs backwards")
+        cpus.update(range(low, high + 1))
+    return cpus
+
+
+@dataclass(frozen=True)
+class CpusConfig:
+    """CPU affinity of each process, as CACAO and MagAO-X pin their real-time loops: a loop kept
+    off the cores of the other loops is never made to wait for them (a reader the scheduler
+    puts on its writer's core waits for that core). Linux cpu lists ("2", "0-3,6"); '' = any."""
+
+    dm_sink: str = setting("", help="CPUs of the DM sink")
+    sim_wfs: str = setting("", help="CPUs of the simulated WFS")
+    sim_camera: str = setting("", help="CPUs of the simulated camera")
+    worker: str = setting("", help="CPUs of the RTFA worker's frame loop")
+    solver: str = setting("", help="CPUs of the worker's solver process ('' = any CPU, also "
+                                   "when the worker is pinned)")
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if value:
+                try:
+                    cpu_list(value)
+                except ValueError as exc:
+                    raise ValueError(f"{f.name} = {value!r}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class SimWFSConfig:
     """The simulated wavefront sensor: the frame clock."""
@@ -202,6 +239,7 @@ SERVICE_SECTIONS: dict[str, type] = {
     "streams": StreamsConfig, "run": RunConfig, "sim_wfs": SimWFSConfig,
     "sim_camera": SimCameraConfig, "dm_sink": DMSinkConfig, "algorithm": AlgorithmConfig,
     "worker": WorkerConfig, "supervisor": SupervisorConfig, "network": NetworkConfig,
+    "cpus": CpusConfig,
 }
 
 

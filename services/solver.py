@@ -109,8 +109,9 @@ def _serve(conn, blas_threads: int) -> None:
 class SolverProcess:
     """A child process that solves snapshots; one solve at a time (calls are serialised)."""
 
-    def __init__(self, blas_threads: int = 1):
+    def __init__(self, blas_threads: int = 1, cpus: set[int] | None = None):
         self.blas_threads = int(blas_threads)
+        self.cpus = cpus           # the child's CPU affinity; None: inherited
         self._context = multiprocessing.get_context("spawn")   # the worker has threads: no fork
         self._process = None
         self._conn = None
@@ -138,6 +139,8 @@ class SolverProcess:
             if policy != os.SCHED_OTHER:
                 os.sched_setscheduler(0, policy, param)
         child.close()
+        if self.cpus is not None:
+            os.sched_setaffinity(self._process.pid, self.cpus)
         self._conn = parent
 
     def solve(self, snapshot, method: str):

@@ -42,7 +42,7 @@ from streams import Stream
 
 from .base import (Disconnected, Service, State, background_priority, normal_priority,
                    state_dir_of)
-from .config import PROGRESS_KEYWORD, AlgorithmConfig, channel_name
+from .config import PROGRESS_KEYWORD, AlgorithmConfig, channel_name, cpu_list
 from .control import Setting
 from .dm_sink import dm_command_shape, dm_stats, dm_support
 from .solver import SolverProcess
@@ -77,6 +77,14 @@ def search_basis(config) -> np.ndarray:
         raise ValueError("algorithm.basis: the search basis is empty")
     return np.concatenate(modes)
 
+
+def solver_cpus(cpus) -> set[int] | None:
+    """CPUs of the solver process (``cpus`` the [cpus] section): ``cpus.solver``, else any CPU
+    when the worker is pinned (a solve must not be confined to the frame loop's core), else
+    None (inherited)."""
+    if cpus.solver:
+        return cpu_list(cpus.solver)
+    return set(range(os.cpu_count())) if cpus.worker else None
 
 class LatencyHistogram:
     """Camera-write → worker-read latencies in 10 µs bins (O(1) per frame, no allocation)."""
@@ -131,7 +139,8 @@ class Worker(Service):
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtfa-background",
                                             initializer=background_priority)
         if config.worker.solver == "process":
-            self._solver, self._solve_pool = SolverProcess(config.run.blas_threads), self._executor
+            self._solver = SolverProcess(config.run.blas_threads, solver_cpus(config.cpus))
+            self._solve_pool = self._executor
         else:
             self._solver = None
             self._solve_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtfa-solve",

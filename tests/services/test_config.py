@@ -50,10 +50,18 @@ def test_unknown_key_is_named(override, key):
     ("worker.channel=3", "worker.channel: 3 is forbidden"),
     ("worker.channel=0", "worker.channel: 0 is forbidden"),
     ("sim_wfs.rate_hz=-5", "sim_wfs.rate_hz: -5.0 is below the minimum 0.0"),
+    ('cpus.worker="1-"', "cpus: worker = '1-': not a cpu list"),
+    ('cpus.solver="3-1"', "cpus: solver = '3-1': the range '3-1' runs backwards"),
 ])
 def test_bad_values_are_named(override, message):
     with pytest.raises(cfg.ConfigError, match=message):
         cfg.load(overrides=[override])
+
+
+def test_cpu_lists_read_as_taskset_does():
+    assert cfg.cpu_list("0-2,5") == {0, 1, 2, 5}
+    assert cfg.cpu_list(" 3 ") == {3}
+    assert cfg.load(overrides=['cpus.worker="2-3"']).cpus.worker == "2-3"
 
 
 def test_precedence_defaults_file_then_overrides(tmp_path):

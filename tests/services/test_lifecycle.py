@@ -95,6 +95,37 @@ def test_rt_priority_makes_the_service_fifo(deployment):
     assert os.sched_getparam(proc.pid).sched_priority == 10
 
 
+@pytest.mark.integration
+@pytest.mark.timeout(90)
+def test_cpus_pin_a_service_and_a_list_of_no_allowed_cpu_fails_at_configure(deployment):
+    cpu = max(os.sched_getaffinity(0))
+    proc = deployment.start("services.dm_sink", "--set", f'cpus.dm_sink="{cpu}"')
+    deployment.wait("dm-sink", lambda s: s["state"] == State.OPERATING, what="OPERATING")
+    assert os.sched_getaffinity(proc.pid) == {cpu}
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(5) == 0
+    bad = subprocess.run([sys.executable, "-m", "services.dm_sink", *deployment.args(), "--set",
+                          'cpus.dm_sink="4095"'], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2
+    assert "cpus.dm_sink = '4095'" in bad.stderr and "allows CPUs" in bad.stderr
+
+
+def test_a_pinned_workers_solver_may_use_any_cpu_unless_cpus_solver_pins_it():
+    from services.config import CpusConfig
+    from services.solver import SolverProcess
+    from services.worker import solver_cpus
+    assert solver_cpus(CpusConfig()) is None
+    assert solver_cpus(CpusConfig(worker="0")) == set(range(os.cpu_count()))
+    cpu = min(os.sched_getaffinity(0))
+    assert solver_cpus(CpusConfig(worker="0", solver=str(cpu))) == {cpu}
+    solver = SolverProcess(cpus={cpu})
+    try:
+        solver.start()
+        assert os.sched_getaffinity(solver.pid) == {cpu}
+    finally:
+        solver.close()
+
+
 def test_background_work_of_a_fifo_loop_runs_below_it_and_solves_at_normal_priority():
     from concurrent.futures import ThreadPoolExecutor
 
