@@ -305,8 +305,8 @@ def latency(args):
 
 
 # ---------------------------------------------------------------- 3. sustained rate
-def rate_trial(rate, ring, seconds):
-    written, elapsed, got = run_stream("bench_rate", 10**9, rate, seconds, ring, 0.0, False)
+def rate_trial(rate, ring, seconds, spin):
+    written, elapsed, got = run_stream("bench_rate", 10**9, rate, seconds, ring, spin, False)
     ok = got["lost"] == 0 and got["disorder"] == 0 and got["n"] == written
     label = "free-running" if rate == 0 else f"paced at {rate:7.0f} Hz"
     print(f"  ring {ring:5d}, writer {label}: wrote {written / elapsed:7.0f} Hz, reader got "
@@ -317,9 +317,11 @@ def rate_trial(rate, ring, seconds):
 
 def sustained(args):
     for ring in args.rings:
-        print(f"\nsustained rate, one blocking reader, ring {ring}, {args.rate_seconds:g} s per "
+        reader = (f"one reader spinning up to {args.rate_spin * 1e3:g} ms" if args.rate_spin
+                  else "one blocking reader")
+        print(f"\nsustained rate, {reader}, ring {ring}, {args.rate_seconds:g} s per "
               f"trial ({load()}):")
-        ok, top = rate_trial(0, ring, args.rate_seconds)
+        ok, top = rate_trial(0, ring, args.rate_seconds, args.rate_spin)
         if ok:
             print(f"  maximum sustained rate with ring {ring}: >= {top:.0f} Hz (the writer's "
                   f"own maximum; no loss)")
@@ -327,7 +329,7 @@ def sustained(args):
         good, bad = 0.0, top
         while bad - good > args.rate_precision * bad:
             mid = good + 0.5 * (bad - good) if good else 0.25 * bad
-            ok, achieved = rate_trial(mid, ring, args.rate_seconds)
+            ok, achieved = rate_trial(mid, ring, args.rate_seconds, args.rate_spin)
             if ok:
                 good = max(good, achieved)    # the rate written, which may fall short of mid
             else:
@@ -352,6 +354,8 @@ def main():
     p.add_argument("--rings", type=lambda t: [int(x) for x in t.split(",")], default=[64, 1024],
                    help="ring depths of the sustained-rate search")
     p.add_argument("--rate-seconds", type=float, default=3.0, help="length of a rate trial (s)")
+    p.add_argument("--rate-spin", type=float, default=0.0,
+                   help="the rate trials' reader polls this long before blocking (s; 0: blocking)")
     p.add_argument("--rate-precision", type=float, default=0.05,
                    help="stop the rate bisection at this relative width")
     p.add_argument("--skip", default="", help="comma list of parts to skip: calls,latency,rate")
