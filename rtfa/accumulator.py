@@ -237,9 +237,8 @@ class Accumulator:
         if self._normals is None:
             u = self.form.n_unknowns + 1
             self._normals = np.empty((self.model.n_pixels, u, u), np.result_type(self.form.dtype, np.float64))
-        if self._normal_frames == 0 or self._normal_frames > t:
+        if self._normal_frames == 0:
             self._normals[...] = 0
-            self._normal_frames = 0
         normal_matrices(rows[:, self._normal_frames:], y[:, self._normal_frames:], out=self._normals)
         self._normal_frames = t
         return _solve(self, rows, y, self._model_intensity[:t].T, method, pixel, self._normals)

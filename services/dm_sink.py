@@ -57,10 +57,10 @@ def dm_support(config) -> np.ndarray:
 def dm_stats(frame: np.ndarray, support: np.ndarray, stroke_limit: float) -> dict:
     """The ``dm`` telemetry of a command frame (metres of OPD): ``rms_m`` over ``support``,
     ``max_stroke_m`` = max |frame|, ``saturated_fraction`` of elements at ±``stroke_limit``."""
-    active = frame[support]
+    active, stroke = frame[support], np.abs(frame)
     return {"rms_m": float(np.sqrt(np.mean(np.square(active, dtype=np.float64)))),
-            "max_stroke_m": float(np.max(np.abs(frame))),
-            "saturated_fraction": float(np.mean(np.abs(frame) >= frame.dtype.type(stroke_limit))),
+            "max_stroke_m": float(np.max(stroke)),
+            "saturated_fraction": float(np.mean(stroke >= frame.dtype.type(stroke_limit))),
             "stroke_limit_m": float(stroke_limit)}
 
 

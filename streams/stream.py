@@ -273,7 +273,6 @@ class Stream:
                               offset=sec.cb_data) if self.ring else ())
         self._cb_slots = list(cb_data)                        # one numpy view per ring slot
         self._read_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_read_pid)
-        self._write_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_write_pid)
         self.keywords = Keywords((layout.Keyword * h.NBkw).from_buffer(mm, sec.keywords),
                                  self.name)
         self._views = views = [memoryview(mm)]
@@ -290,7 +289,7 @@ class Stream:
         self._hq = view(0, layout.HEADER_SIZE, "q")
         self._mdQ = view(sec.cb_metadata, layout.CBFRAMEMD_SIZE * self.ring, "Q")
         self._mdq = view(sec.cb_metadata, layout.CBFRAMEMD_SIZE * self.ring, "q")
-        self._wpid = view(sec.sem_write_pid, 4 * h.sem, "i")
+        self._wpid = view(sec.sem_write_pid, 4 * h.sem, "i")   # semWritePID
         if version == layout.VERSION:
             self._base = ctypes.c_char.from_buffer(mm)
             sem_bytes = layout.SEM_T_SIZE * h.sem
@@ -384,7 +383,7 @@ class Stream:
             return
         self._hdr = self._data = self._base = None
         self._cb_slots = []
-        self._read_pid = self._write_pid = None
+        self._read_pid = None
         self.keywords = None
         self._sems = []
         if self._sem_array is not None:
@@ -437,7 +436,7 @@ class Stream:
 
     def writer_pids(self) -> list[int]:
         """semWritePID of every slot (the PID that last posted it)."""
-        return [int(p) for p in self._write_pid]
+        return list(self._wpid or ())
 
     # ---------------------------------------------------------------- writing
     def write(self, frame, atime=None, cnt0: int | None = None) -> int:

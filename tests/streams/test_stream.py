@@ -261,7 +261,7 @@ def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, value_word
         s.write(zeros)
         assert s.semaphore_values() == [min(k, 10)] * 3          # sem_getvalue's view
     assert s.writer_pids() == [os.getpid()] * 3
-    s._write_pid[2] = 4242                                    # as if another writer posted it
+    s._wpid[2] = 4242                                         # as if another writer posted it
     s.write(zeros)
     assert s.writer_pids()[2] == 4242 and s.semaphore_values() == [10] * 3
     fixed = s._sems[2]                                        # a C tool on index 2, unclaimed
