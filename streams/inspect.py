@@ -9,7 +9,7 @@ import numpy as np
 
 from . import layout
 from .errors import StreamError
-from .stream import Stream, pid_alive, shm_dir, stream_path
+from .stream import Stream, holds_stream, shm_dir, stream_path
 
 SUFFIX = ".im.shm"
 
@@ -42,8 +42,8 @@ def list_streams(directory: str | None = None, sample_s: float = 0.2) -> list[di
         rows.append({
             "name": os.path.basename(s.path)[: -len(SUFFIX)], "shape": s.shape,
             "dtype": str(s.dtype), "cnt0": s.cnt0, "rate_hz": rate, "ring": s.ring,
-            "version": s.version, "writer_pid": writer, "writer_alive": pid_alive(writer),
-            "readers": [(i, p, pid_alive(p)) for i, p in enumerate(s.reader_pids()) if p > 0],
+            "version": s.version, "writer_pid": writer, "writer_alive": holds_stream(writer, s),
+            "readers": [(i, p, holds_stream(p, s)) for i, p in enumerate(s.reader_pids()) if p > 0],
         })
         s.close()
     return sorted(rows, key=lambda r: r["name"])

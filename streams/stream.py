@@ -73,7 +73,7 @@ def stream_path(name: str) -> str:
 
 
 def pid_alive(pid: int) -> bool:
-    """True when ``pid`` is a running (not zombie) process. PID reuse is not detected."""
+    """True when ``pid`` is a running (not zombie) process (see :func:`maps_file` for reuse)."""
     if pid <= 0:
         return False
     try:
@@ -88,6 +88,29 @@ def pid_alive(pid: int) -> bool:
     except (OSError, IndexError):
         return True
     return state not in (b"Z", b"X")
+
+
+def maps_file(pid: int, dev: int, inode: int) -> bool | None:
+    """Whether process ``pid`` has the file (``st_dev``, ``st_ino``) mapped: a stream's reader
+    or writer always has, so a live PID that has not is a reused one. None when its
+    /proc/PID/maps cannot be read (another user's process, or no /proc)."""
+    major, minor = os.major(dev), os.minor(dev)
+    try:
+        with open(f"/proc/{pid}/maps", "rb") as f:
+            for line in f:
+                fields = line.split(maxsplit=5)
+                if len(fields) > 4 and int(fields[4]) == inode:
+                    file_major, _, file_minor = fields[3].partition(b":")
+                    if (int(file_major, 16), int(file_minor, 16)) == (major, minor):
+                        return True
+    except (OSError, ValueError):
+        return None
+    return False
+
+
+def holds_stream(pid: int, stream: "Stream") -> bool:
+    """True when ``pid`` is alive and, where that can be checked, has ``stream`` mapped."""
+    return pid_alive(pid) and maps_file(pid, stream._dev, stream._file_inode) is not False
 
 
 def _now_ns() -> int:
@@ -642,6 +665,9 @@ def _initialize(mm, sec, name, shape, size, nelement, dt, imagetype, nkw, nsem, 
 class Reader:
     """Reads every frame of a stream in order through its own semaphore slot.
 
+    A slot is free when its semReadPID is 0 or -1, names a dead process, or names a live
+    process that does not have the stream mapped (the PID was reused).
+
     A new reader starts at the current frame: its first ``read`` returns the first frame
     written after it was made. It returns frames losslessly while less than ``ring`` frames
     behind; further behind it skips to the oldest frame still held and reports the skipped
@@ -700,7 +726,7 @@ class Reader:
             for i in range(len(pids)):
                 pid = int(pids[i])
                 mine = (s._dev, s._file_inode, i) in _claimed_slots
-                if pid in (0, -1) or (pid == me and not mine) or (pid != me and not pid_alive(pid)):
+                if pid in (0, -1) or (pid == me and not mine) or (pid != me and not holds_stream(pid, s)):
                     pids[i] = me
                     _claimed_slots.add((s._dev, s._file_inode, i))
                     self._slot = i

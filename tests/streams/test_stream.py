@@ -1,5 +1,7 @@
 """Single-process behaviour: writing, reading, the ring, keywords, slots, errors."""
 import os
+import subprocess
+import sys
 import threading
 import time
 import types
@@ -9,6 +11,7 @@ import pytest
 
 from streams import (NoFreeSemaphoreError, Stream, StreamChangedError, StreamError, semaphore,
                      shm_dir, stream_path)
+from streams.stream import maps_file
 
 
 def frame(shape, value, dtype="float32"):
@@ -314,6 +317,24 @@ def test_anticipating_read_learns_the_period_refuses_negative_margins_and_times_
     s.write(frame((2,), 9))
     assert r.read(timeout=1.0, anticipate=1e-3)[1].cnt0 == 6
     r.close()
+    s.close()
+
+
+def test_a_slot_named_by_a_reused_pid_is_free(shm):
+    """A live process that does not have the stream mapped is not its reader (the PID was
+    reused after the reader died): its slot is taken; this process, which maps it, is seen."""
+    s = Stream.create("reuse", shape=(2,), semaphores=2)
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert maps_file(os.getpid(), s._dev, s._file_inode) is True
+        assert maps_file(other.pid, s._dev, s._file_inode) is False
+        s._read_pid[:] = other.pid            # both slots name a live stranger
+        r = s.reader()
+        assert r.slot == 0 and s.reader_pids() == [os.getpid(), other.pid]
+        r.close()
+    finally:
+        other.kill()
+        other.wait()
     s.close()
 
 
