@@ -689,6 +689,7 @@ class Reader:
         self._last_write_ns = 0    # writetime of the last frame returned (anticipating reads)
         self._period_ns = 0        # the writer's frame period, running estimate (0: unknown)
         self._due_ns = 0           # writetime expected of the next frame (0: unknown)
+        self._off_cadence = False  # the last frame came over half a period off its due time
         self._claim_slot()
         self._start_at_current()
 
@@ -795,30 +796,36 @@ class Reader:
                 info = self._anticipate_and_read(out, timeout, spin, anticipate)
             else:
                 info = self._wait_and_read(out, timeout, spin)
-        if anticipate:
-            self._track_period(info)
         if self._pending_lost or self._relinked:
             info.lost = self._pending_lost
             info.relinked = self._relinked
             self._pending_lost = 0
             self._relinked = False
+        if anticipate:
+            self._track_period(info)
         return out, info
 
     def _track_period(self, info: FrameInfo) -> None:
         """Update the writer's period (1/16 running mean of consecutive writetimes) and the
-        next frame's due time, locked to the writer's cadence (1/4 of each frame's offset
-        from its prediction is kept, so one late frame does not shift the next window)."""
+        next frame's due time, locked to the writer's cadence: 1/4 of each frame's offset from
+        its prediction is kept, so one late frame does not shift the next window. A frame over
+        half a period off (a pause) re-locks the due time on it and leaves the period; two in a
+        row (a new rate) also take their step as the period."""
         now = info.writetime_ns
         step = now - self._last_write_ns
+        consecutive = self._last_write_ns and not info.lost and not info.relinked and 0 < step < _NS
         self._last_write_ns = now
-        if not (self._due_ns and not info.lost and not info.relinked and 0 < step < _NS):
+        offset = now - self._due_ns
+        if not consecutive:
             self._due_ns = now + self._period_ns if self._period_ns else 0
-            if not self._period_ns and 0 < step < _NS and not info.lost:
-                self._period_ns = step
-                self._due_ns = now + step
-            return
-        self._period_ns += (step - self._period_ns) // 16
-        self._due_ns += (now - self._due_ns) // 4 + self._period_ns
+        elif not self._period_ns or (self._off_cadence and 2 * abs(offset) >= self._period_ns):
+            self._period_ns, self._due_ns, self._off_cadence = step, now + step, False
+        elif 2 * abs(offset) < self._period_ns:
+            self._period_ns += (step - self._period_ns) // 16
+            self._due_ns += offset // 4 + self._period_ns
+            self._off_cadence = False
+        else:
+            self._due_ns, self._off_cadence = now + self._period_ns, True
 
     def _anticipate_and_read(self, out: np.ndarray, timeout: float, spin: float,
                              anticipate: float) -> FrameInfo:
@@ -935,6 +942,7 @@ class Reader:
         self._claim_slot()
         self._skip_margin = 0
         self._last_write_ns = self._period_ns = self._due_ns = 0
+        self._off_cadence = False
         if new.ring:
             self._next = 1
         else:

@@ -11,7 +11,7 @@ import pytest
 
 from streams import (NoFreeSemaphoreError, Stream, StreamChangedError, StreamError, semaphore,
                      shm_dir, stream_path)
-from streams.stream import maps_file
+from streams.stream import FrameInfo, maps_file
 
 
 def frame(shape, value, dtype="float32"):
@@ -316,6 +316,38 @@ def test_anticipating_read_learns_the_period_refuses_negative_margins_and_times_
     assert time.monotonic() - start >= 0.3
     s.write(frame((2,), 9))
     assert r.read(timeout=1.0, anticipate=1e-3)[1].cnt0 == 6
+    r.close()
+    s.close()
+
+
+def test_the_anticipating_reader_locks_to_the_writers_cadence(shm):
+    """The due time follows a jittery 1 kHz writer to well under its jitter, a skipped frame
+    (lost) does not enter the period, a pause re-locks on the next frame and keeps the period,
+    and a new rate is taken after two frames."""
+    s = Stream.create("cadence", shape=(2,), ring=4)
+    r = s.reader()
+    rng = np.random.default_rng(1)
+    start, period = 10**18, 1_000_000
+    misses = []
+    for n in range(200):
+        t = start + n * period + int(rng.uniform(-100_000, 100_000))   # +-100 us jitter
+        if n > 50:
+            misses.append(abs(t - r._due_ns))
+        r._track_period(FrameInfo(n + 1, t, t))
+    assert r.frame_period == pytest.approx(1e-3, rel=0.02)
+    assert np.median(misses) < 80_000                     # the frames' own jitter: 50 us median
+    t += 2 * period
+    r._track_period(FrameInfo(202, t, t, lost=1))         # a skip: the period is kept
+    assert r.frame_period == pytest.approx(1e-3, rel=0.02) and r._due_ns == t + r._period_ns
+    t += 300 * period                                     # a pause: re-locked on the next frame
+    r._track_period(FrameInfo(203, t, t))
+    assert r._due_ns == t + r._period_ns and r.frame_period == pytest.approx(1e-3, rel=0.02)
+    t += period
+    r._track_period(FrameInfo(204, t, t))                 # back on cadence
+    for n in range(205, 208):                             # now at 500 Hz
+        t += 2 * period
+        r._track_period(FrameInfo(n, t, t))
+    assert r.frame_period == pytest.approx(2e-3, rel=0.02) and r._due_ns == t + 2 * period
     r.close()
     s.close()
 
