@@ -75,7 +75,12 @@ def test_camera_sigkill_opens_loop_then_supervisor_restarts_it(deployment):
     paired = opened["paired"]
     back = deployment.wait("rtfa-worker", lambda s: s["state"] == State.READY
                            and s["paired"] > paired + 50, 30, "worker reconnected")
-    assert back["dropped"] == 0
+    # The WFS paces itself to the worker, but not for longer than PACE_STALL_S (2 s): when the
+    # restart takes longer (a loaded machine), the WFS frames of the outage that outran its
+    # ring are counted as dropped, once, at the reconnection. None is dropped after it.
+    later = deployment.wait("rtfa-worker", lambda s: s["paired"] > back["paired"] + 50, 30,
+                            "worker running on")
+    assert later["dropped"] == back["dropped"]
     assert deployment.status("sim-camera")["frames"] > 0 and restarted["pid"] != camera_pid
     supervisor.send_signal(signal.SIGTERM)
     assert supervisor.wait(15) == 0
