@@ -14,6 +14,7 @@ import mmap
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import MutableMapping
 from dataclasses import dataclass
 
@@ -25,6 +26,7 @@ from .semaphore import InFileSemaphore, SemaphoreArray
 
 DEFAULT_MODE = 0o660
 RELINK_POLL_S = 0.2     # longest single semaphore wait before the reader checks for a new writer
+PERIOD_STEPS = 15       # frame steps whose median is an anticipating reader's writer period
 _NS = 1_000_000_000
 _HEAD_SPINS = 20000     # reads of a header held mid-write before giving up and waiting instead
 
@@ -686,10 +688,11 @@ class Reader:
         self._slot = None
         self._checked_out = None   # the last caller buffer found to fit (checked once)
         self._seen_cnt0 = -1       # cnt0 seen by the last attempt to read (spin polls for change)
-        self._last_write_ns = 0    # writetime of the last frame returned (anticipating reads)
-        self._period_ns = 0        # the writer's frame period, running estimate (0: unknown)
-        self._due_ns = 0           # writetime expected of the next frame (0: unknown)
-        self._off_cadence = False  # the last frame came over half a period off its due time
+        # Anticipating reads: (cnt0, writetime) of the last frame returned, the last frame
+        # steps (ns), the writer's period (their median) and the next frame's due writetime.
+        self._last_write = None
+        self._steps = deque(maxlen=PERIOD_STEPS)
+        self._period_ns = self._due_ns = 0
         self._claim_slot()
         self._start_at_current()
 
@@ -806,26 +809,30 @@ class Reader:
         return out, info
 
     def _track_period(self, info: FrameInfo) -> None:
-        """Update the writer's period (1/16 running mean of consecutive writetimes) and the
-        next frame's due time, locked to the writer's cadence: 1/4 of each frame's offset from
-        its prediction is kept, so one late frame does not shift the next window. A frame over
-        half a period off (a pause) re-locks the due time on it and leaves the period; two in a
-        row (a new rate) also take their step as the period."""
+        """Update the writer's period, the median frame step (writetime over cnt0) of the last
+        ``PERIOD_STEPS`` frames (a pause, or a short catch-up burst after a writer's stall,
+        barely moves it; a new rate is taken after half of them), and the next frame's due time,
+        locked to the writer's cadence: 1/4 of a frame's offset from its prediction is kept, so
+        one late frame does not shift the next window; an offset over half a period re-locks."""
         now = info.writetime_ns
-        step = now - self._last_write_ns
-        consecutive = self._last_write_ns and not info.lost and not info.relinked and 0 < step < _NS
-        self._last_write_ns = now
+        if info.relinked or not now:   # a new writer, or one that stamps no writetime
+            self._forget_cadence()
+        last, self._last_write = self._last_write, (info.cnt0, now) if now else None
+        if last is not None and info.cnt0 > last[0] and now > last[1]:
+            self._steps.append((now - last[1]) // (info.cnt0 - last[0]))
+        if not self._steps:
+            return
+        period = self._period_ns = sorted(self._steps)[len(self._steps) // 2]
         offset = now - self._due_ns
-        if not consecutive:
-            self._due_ns = now + self._period_ns if self._period_ns else 0
-        elif not self._period_ns or (self._off_cadence and 2 * abs(offset) >= self._period_ns):
-            self._period_ns, self._due_ns, self._off_cadence = step, now + step, False
-        elif 2 * abs(offset) < self._period_ns:
-            self._period_ns += (step - self._period_ns) // 16
-            self._due_ns += offset // 4 + self._period_ns
-            self._off_cadence = False
+        if self._due_ns and 2 * abs(offset) < period:
+            self._due_ns += offset // 4 + period
         else:
-            self._due_ns, self._off_cadence = now + self._period_ns, True
+            self._due_ns = now + period
+
+    def _forget_cadence(self) -> None:
+        self._last_write = None
+        self._steps.clear()
+        self._period_ns = self._due_ns = 0
 
     def _anticipate_and_read(self, out: np.ndarray, timeout: float, spin: float,
                              anticipate: float) -> FrameInfo:
@@ -941,8 +948,7 @@ class Reader:
         self._stream = new
         self._claim_slot()
         self._skip_margin = 0
-        self._last_write_ns = self._period_ns = self._due_ns = 0
-        self._off_cadence = False
+        self._forget_cadence()
         if new.ring:
             self._next = 1
         else:

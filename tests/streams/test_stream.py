@@ -321,9 +321,9 @@ def test_anticipating_read_learns_the_period_refuses_negative_margins_and_times_
 
 
 def test_the_anticipating_reader_locks_to_the_writers_cadence(shm):
-    """The due time follows a jittery 1 kHz writer to well under its jitter, a skipped frame
-    (lost) does not enter the period, a pause re-locks on the next frame and keeps the period,
-    and a new rate is taken after two frames."""
+    """The due time follows a jittery 1 kHz writer to well under its jitter; a skipped frame,
+    a pause and the catch-up burst after a writer's stall leave the period and re-lock the due
+    time; a new rate is taken after half the frame steps kept."""
     s = Stream.create("cadence", shape=(2,), ring=4)
     r = s.reader()
     rng = np.random.default_rng(1)
@@ -337,17 +337,20 @@ def test_the_anticipating_reader_locks_to_the_writers_cadence(shm):
     assert r.frame_period == pytest.approx(1e-3, rel=0.02)
     assert np.median(misses) < 80_000                     # the frames' own jitter: 50 us median
     t += 2 * period
-    r._track_period(FrameInfo(202, t, t, lost=1))         # a skip: the period is kept
+    r._track_period(FrameInfo(202, t, t, lost=1))         # a skip
     assert r.frame_period == pytest.approx(1e-3, rel=0.02) and r._due_ns == t + r._period_ns
-    t += 300 * period                                     # a pause: re-locked on the next frame
+    t += 300 * period                                     # a pause
     r._track_period(FrameInfo(203, t, t))
     assert r._due_ns == t + r._period_ns and r.frame_period == pytest.approx(1e-3, rel=0.02)
-    t += period
-    r._track_period(FrameInfo(204, t, t))                 # back on cadence
-    for n in range(205, 208):                             # now at 500 Hz
+    for n in range(204, 209):                             # a stall, then a burst catching up
+        t += 50_000
+        r._track_period(FrameInfo(n, t, t))
+    assert r.frame_period == pytest.approx(1e-3, rel=0.1)   # not the burst's 50 us
+    for n in range(209, 229):                             # now at 500 Hz
         t += 2 * period
         r._track_period(FrameInfo(n, t, t))
-    assert r.frame_period == pytest.approx(2e-3, rel=0.02) and r._due_ns == t + 2 * period
+    assert r.frame_period == pytest.approx(2e-3, rel=0.02)
+    assert abs(r._due_ns - (t + 2 * period)) < 100_000     # locked again
     r.close()
     s.close()
 
