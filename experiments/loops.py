@@ -118,7 +118,7 @@ def closed_loop(bench, accumulator, integrator, frames: int, start: int, method:
     for n in range(frames):
         frame = bench.step()
         image = np.asarray(frame.image, dtype=float)
-        batch_sum = image.copy() if batch_sum is None else batch_sum + image
+        batch_sum = image if batch_sum is None else batch_sum + image   # never updated in place
         batch_count += 1
         if n >= start:
             strehl.append(bench.strehl)

@@ -5,7 +5,7 @@ import pytest
 
 import rtfa
 from rtfa.regression import RegressionForm
-from rtfa.solvers import _consistency
+from rtfa.solvers import _consistency, _ridge_solve
 
 from conftest import TRUE_A, relative_error
 
@@ -243,3 +243,10 @@ def test_pixel_coefficients_include_the_operating_point(model, basis, run):
     acc = accumulate(model, basis, run, frames=100, operating_point=0.9 * TRUE_A)
     res = acc.solve("AL")
     np.testing.assert_allclose(res.pixel_coefficients.mean(axis=0), res.coefficients, rtol=1e-12)
+
+
+def test_a_normal_matrix_that_is_not_positive_definite_is_named():
+    """Sums of outer products plus the ridge always are; a corrupted one is refused, named."""
+    grams = np.stack([np.eye(3), -np.eye(3)])
+    with pytest.raises(np.linalg.LinAlgError, match="normal matrix of system 1 is not positive definite"):
+        _ridge_solve(grams, np.ones((2, 3)), np.ones(3))
