@@ -278,6 +278,13 @@ def run_floor(frames: int, rate: float, spin: bool):
     return np.frombuffer(b"".join(chunks), np.int64)
 
 
+def report_reader(written: int, got: dict) -> None:
+    """One latency run's line: frames received, lost, out of order, percentiles, reader CPU."""
+    print(f"  Stream -> Reader, {got['n']} of {written} received, {got['lost']} lost, "
+          f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}  "
+          f"reader CPU {got['cpu']:.0%}")
+
+
 def latency(args):
     for spin in (0.0, args.spin):
         mode = ("blocking on the semaphore" if spin == 0
@@ -289,9 +296,7 @@ def latency(args):
               f"{percentiles(floor)}")
         written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, spin,
                                      True)
-        print(f"  Stream -> Reader, {got['n']} of {written} received, {got['lost']} lost, "
-              f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}  "
-              f"reader CPU {got['cpu']:.0%}")
+        report_reader(written, got)
         if floor.size and got["n"]:
             print(f"  p50 ratio stream / bare: "
                   f"{np.median(got['lat_ns']) / np.median(floor):.2f}")
@@ -299,9 +304,7 @@ def latency(args):
           f"(asleep until {args.anticipate * 1e6:g} us before each expected frame) ({load()}):")
     written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, 0.0, True,
                                  anticipate=args.anticipate)
-    print(f"  Stream -> Reader, {got['n']} of {written} received, {got['lost']} lost, "
-          f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}  "
-          f"reader CPU {got['cpu']:.0%}")
+    report_reader(written, got)
 
 
 # ---------------------------------------------------------------- 3. sustained rate

@@ -86,6 +86,7 @@ def solver_cpus(cpus) -> set[int] | None:
         return cpu_list(cpus.solver)
     return set(range(os.cpu_count())) if cpus.worker else None
 
+
 class LatencyHistogram:
     """Camera-write → worker-read latencies in 10 µs bins (O(1) per frame, no allocation)."""
 

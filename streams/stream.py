@@ -815,7 +815,7 @@ class Reader:
         locked to the writer's cadence: 1/4 of a frame's offset from its prediction is kept, so
         one late frame does not shift the next window; an offset over half a period re-locks."""
         now = info.writetime_ns
-        if info.relinked or not now:   # a new writer, or one that stamps no writetime
+        if not now:   # a writer that stamps no writetime (a relink forgets the cadence itself)
             self._forget_cadence()
         last, self._last_write = self._last_write, (info.cnt0, now) if now else None
         if last is not None and info.cnt0 > last[0] and now > last[1]:

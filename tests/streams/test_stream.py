@@ -355,6 +355,23 @@ def test_the_anticipating_reader_locks_to_the_writers_cadence(shm):
     s.close()
 
 
+def test_an_anticipating_reader_forgets_the_old_writers_cadence_on_relink(shm):
+    s = Stream.create("recadence", shape=(2,), ring=8)
+    r = s.reader()
+    for i in range(1, 4):
+        s.write(frame((2,), i))
+        r.read(timeout=1.0, anticipate=1e-3)
+        time.sleep(0.01)
+    assert r.frame_period is not None
+    s2 = Stream.create("recadence", shape=(2,), ring=8)
+    s2.write(frame((2,), 7))
+    _, info = r.read(timeout=2.0, anticipate=1e-3)
+    assert info.relinked and r.frame_period is None and r._due_ns == 0
+    r.close()
+    s.close()
+    s2.close()
+
+
 def test_a_slot_named_by_a_reused_pid_is_free(shm):
     """A live process that does not have the stream mapped is not its reader (the PID was
     reused after the reader died): its slot is taken; this process, which maps it, is seen."""
