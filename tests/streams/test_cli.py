@@ -44,6 +44,20 @@ def test_ls_show_rm(shm, capsys):
     s.close()
 
 
+def test_ls_shows_a_reader_slot_of_a_reused_pid_as_not_alive(shm):
+    s = Stream.create("stale", shape=(2,), semaphores=2)
+    stranger = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        s._read_pid[1] = stranger.pid          # a live process that never opened the stream
+        with s.reader():
+            readers = {row["name"]: row for row in list_streams(sample_s=0.05)}["stale"]["readers"]
+        assert readers == [(0, os.getpid(), True), (1, stranger.pid, False)]
+    finally:
+        stranger.kill()
+        stranger.wait()
+    s.close()
+
+
 @pytest.mark.integration
 @pytest.mark.timeout(30)
 def test_watch_reports_rate_and_loss(shm):
