@@ -4,7 +4,8 @@ Thread-safety contract
 ----------------------
 ``add``, ``reset`` and ``snapshot`` mutate or read the accumulator's buffers and must be called
 from one thread (or serialised by the caller); they hold no locks. ``snapshot()`` copies the
-filled rows (a few MB, milliseconds) into an independent :class:`Snapshot` whose ``solve`` may run
+stored fields (3 MB at T = 150, K = 14: about a millisecond) into an independent
+:class:`Snapshot` whose ``solve`` may run
 in any other thread while ``add`` continues. ``Accumulator.solve`` gives the same result (to
 rounding) without the copy, from the add thread: it keeps the per-pixel normal matrices of the
 frames already reduced and adds only the new frames' (see :meth:`Accumulator.solve`).
@@ -17,7 +18,7 @@ import numpy as np
 from rtfa.fields import FieldStack
 from rtfa.model import InstrumentModel
 from rtfa.regression import RegressionForm
-from rtfa.solvers import METHODS, EstimateResult, _consistency, normal_matrices, solve_rows
+from rtfa.solvers import METHODS, EstimateResult, _consistency, normal_matrices, solve_fields
 
 
 def _check_real_map(name: str, value, shape) -> np.ndarray:
@@ -44,20 +45,26 @@ def _check_operating_point(value, n_modes: int) -> np.ndarray:
 class Snapshot:
     """An independent copy of accumulated frames, solvable in any thread.
 
-    ``rows`` (P, T, U), ``y`` and ``model_intensity`` (P, T) are pixel-major views of frame-major
-    copies (a plain memory copy, no transpose, at snapshot time: the add thread is not held up).
+    ``fields`` (P, T, F) sqrt(photons), ``y`` and ``model_intensity`` (P, T) photons are
+    pixel-major views of frame-major copies (a plain memory copy, no transpose, at snapshot
+    time: the add thread is not held up).
     """
 
-    def __init__(self, model: InstrumentModel, basis: np.ndarray, form: RegressionForm, rows, y,
+    def __init__(self, model: InstrumentModel, basis: np.ndarray, form: RegressionForm, fields, y,
                  model_intensity, weighting: bool, rejected: int, operating_point: np.ndarray):
         self.model, self.basis, self.form = model, basis, form
         self.operating_point = operating_point
-        self.rows, self.y, self.model_intensity = rows.transpose(2, 0, 1), y.T, model_intensity.T
+        self.fields, self.y, self.model_intensity = fields.transpose(2, 0, 1), y.T, model_intensity.T
         self.weighting, self.rejected = weighting, rejected
 
     @property
     def frames(self) -> int:
-        return self.rows.shape[1]
+        return self.fields.shape[1]
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The regression rows h (P, T, n_unknowns) of the copied frames (formed on each call)."""
+        return np.moveaxis(self.form.rows(np.moveaxis(self.fields, -1, 0)), 0, -1)
 
     def min_frames(self, method: str) -> int:
         """Fewest frames ``method`` needs."""
@@ -71,15 +78,15 @@ class Snapshot:
         method : "PL" (one pixel alone; ``pixel`` is its row-major index in the search box,
             default the centre), "AL" (mean of all pixels' PL estimates) or "joint".
         """
-        return _solve(self, self.rows, self.y, self.model_intensity, method, pixel)
+        return _solve(self, self.fields, self.y, self.model_intensity, method, pixel)
 
 
-def _solve(source, rows, y, model_intensity, method: str, pixel, normals=None) -> EstimateResult:
-    """Checks, solve and result of pixel-major ``rows`` (P, T, U), ``y``, ``model_intensity``
+def _solve(source, fields, y, model_intensity, method: str, pixel, normals=None) -> EstimateResult:
+    """Checks, solve and result of pixel-major ``fields`` (P, T, F), ``y``, ``model_intensity``
     (P, T) for a Snapshot or Accumulator ``source``; ``normals``: their cached normal matrices."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    frames = rows.shape[1]
+    frames = fields.shape[1]
     need = source.min_frames(method)
     if frames < need:
         raise ValueError(f"solve(method={method!r}) needs at least {need} frames, got {frames}")
@@ -87,8 +94,8 @@ def _solve(source, rows, y, model_intensity, method: str, pixel, normals=None) -
     n_pix = model.n_pixels
     if pixel is not None and not 0 <= int(pixel) < n_pix:
         raise ValueError(f"pixel must be in [0, {n_pix}), got {pixel!r}")
-    x, x_pix, cond, residual, under = solve_rows(form, rows, y, model_intensity, method, source.weighting, pixel,
-                                                 normals)
+    x, x_pix, cond, residual, under = solve_fields(form, fields, y, model_intensity, method, source.weighting,
+                                                   pixel, normals)
     a = x[form.linear_columns] + point
     coefficients = np.real(a).astype(np.float64)
     phase = np.tensordot(coefficients, source.basis, axes=1)
@@ -162,13 +169,14 @@ class Accumulator:
         self.weighting = bool(weighting)
         self.max_frames = int(max_frames)
         n_pix = model.n_pixels
-        # Frame-major, unknown-major storage (T, U, P): one frame's rows are one contiguous block
-        # and each unknown's column a contiguous row (float32 / complex64: ~1e-7 relative, far
-        # below photon noise; the solvers accumulate in double precision).
-        self._rows = np.zeros((self.max_frames, self.form.n_unknowns, n_pix), self.form.dtype)
+        # Frame-major storage of the fields (T, F, P): one frame's fields are one contiguous
+        # block, written by the field stack itself (model precision: complex64 by default, ~1e-7
+        # relative, far below photon noise). The rows h, a fixed function of the fields with
+        # 8x (phase form, K = 14) to 15x (complex form) more numbers, are formed at solve time,
+        # a block of pixels at a time in double precision, where they are vectorised over frames.
+        self._fields = np.zeros((self.max_frames, self.fields.n_fields, n_pix), model.field_dtype)
         self._y = np.zeros((self.max_frames, n_pix), np.float32)
         self._model_intensity = np.zeros((self.max_frames, n_pix), np.float32)
-        self._scratch = self.form.allocate(n_pix)
         self.frames = 0
         self.rejected = 0
         # Incremental solves: normal matrices of frames [0, _normal_frames), allocated on first solve.
@@ -195,15 +203,13 @@ class Accumulator:
             self.rejected += 1
             return False
         t = self.frames
-        fields = self.fields.compute(phase)
-        e0 = fields[0]
+        e0 = self.fields.compute(phase, out=self._fields[t])[0]
         intensity = self._model_intensity[t]
         np.multiply(e0.real, e0.real, out=intensity)
         intensity += e0.imag * e0.imag
         size = self.model.region_size
         np.subtract(image[self.model.region], intensity.reshape(size, size), out=self._y[t].reshape(size, size),
                     casting="same_kind")
-        self.form.fill(fields, self._rows[t], self._scratch)
         self.frames = t + 1
         return True
 
@@ -216,7 +222,7 @@ class Accumulator:
     def snapshot(self) -> Snapshot:
         """Copy the accumulated frames into an independent, solvable :class:`Snapshot`."""
         t = self.frames
-        return Snapshot(self.model, self.basis, self.form, self._rows[:t].copy(), self._y[:t].copy(),
+        return Snapshot(self.model, self.basis, self.form, self._fields[:t].copy(), self._y[:t].copy(),
                         self._model_intensity[:t].copy(), self.weighting, self.rejected, self.operating_point)
 
     def min_frames(self, method: str) -> int:
@@ -230,18 +236,17 @@ class Accumulator:
         the previous solve are kept, and only the frames added since are reduced and added, so
         checkpoint solves on a growing accumulator cost the new frames plus the small solves.
         ``reset`` clears them. Photon-noise weighting reuses them for its first (unweighted) pass;
-        its reweighted pass is rebuilt from all rows. Equal to ``snapshot().solve`` to rounding.
+        its reweighted pass is rebuilt from all frames. Equal to ``snapshot().solve`` to rounding.
         """
         t = self.frames
-        rows, y = self._rows[:t].transpose(2, 0, 1), self._y[:t].T
+        fields, y = self._fields[:t].transpose(2, 0, 1), self._y[:t].T
         if self._normals is None:
             u = self.form.n_unknowns + 1
-            self._normals = np.empty((self.model.n_pixels, u, u), np.result_type(self.form.dtype, np.float64))
-        if self._normal_frames == 0:
-            self._normals[...] = 0
-        normal_matrices(rows[:, self._normal_frames:], y[:, self._normal_frames:], out=self._normals)
+            self._normals = np.empty((self.model.n_pixels, u, u), self.form.dtype)
+        normal_matrices(self.form, fields[:, self._normal_frames:], y[:, self._normal_frames:], out=self._normals,
+                        accumulate=self._normal_frames > 0)
         self._normal_frames = t
-        return _solve(self, rows, y, self._model_intensity[:t].T, method, pixel, self._normals)
+        return _solve(self, fields, y, self._model_intensity[:t].T, method, pixel, self._normals)
 
 
 def estimate(model: InstrumentModel, basis, wfs_phases, frames, method: str = "joint", planet=None,

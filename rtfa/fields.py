@@ -70,6 +70,7 @@ class FieldStack:
         self._half, self._half_2d = half, half.reshape(cols * n_fields, n)
         self._focal, self._focal_fields = focal, focal.reshape(cols, n_fields, rows).transpose(1, 2, 0)
         self._coeffs, self._leak, self._fields_3d = coeffs, leak, self._fields.reshape(n_fields, rows, cols)
+        self._field_shape = (n_fields, rows, cols)
         if n_modes == 1:  # order 2 (piston only): the leak is an outer product, no BLAS call
             self._leak_product = np.multiply
             self._leak_operands = (coeffs.reshape(n_fields, 1, 1), self._mode_images.reshape(1, rows, cols))
@@ -79,10 +80,11 @@ class FieldStack:
             self._leak_operands = (coeffs.reshape(n_fields, n_modes), self._mode_images)
             self._leak_out = leak.reshape(n_fields, rows * cols)
 
-    def compute(self, phase: np.ndarray) -> np.ndarray:
+    def compute(self, phase: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Fields (F, n_pixels) in sqrt(photons) for one AO residual phase map (N, N) in rad.
 
-        Pixels are the search region's, row-major. The returned array is an internal buffer.
+        Pixels are the search region's, row-major. Written into ``out`` (C-contiguous, the
+        model's field dtype) if given, else into an internal buffer that the next call overwrites.
         """
         theta = self._phase
         np.copyto(theta, phase.T, casting="same_kind")
@@ -93,5 +95,11 @@ class FieldStack:
         np.matmul(self._half_2d, self._rows_matrix_t, out=self._focal)  # (cols F, rows)
         np.matmul(self._mode_weights, self._carrier_flat, out=self._coeffs)
         self._leak_product(*self._leak_operands, out=self._leak_out)
-        np.subtract(self._focal_fields, self._leak, out=self._fields_3d)
-        return self._fields
+        if out is None:
+            np.subtract(self._focal_fields, self._leak, out=self._fields_3d)
+            return self._fields
+        if out.shape != self._fields.shape or out.dtype != self._fields.dtype or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous {self._fields.dtype} array of shape {self._fields.shape}, "
+                             f"got {out.dtype} {out.shape}")
+        np.subtract(self._focal_fields, self._leak, out=out.reshape(self._field_shape))
+        return out

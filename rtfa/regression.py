@@ -21,7 +21,7 @@ FORMS = ("phase", "complex")
 
 
 class RegressionForm:
-    """Column layout of h and the modulator stack it needs; builds one frame's rows.
+    """Column layout of h and the modulator stack it needs; forms the rows from the fields.
 
     Parameters
     ----------
@@ -36,6 +36,7 @@ class RegressionForm:
     n_unknowns : length of x.
     planet_column, linear_columns, conjugate_columns, product_columns : indices into x.
     products : (n_products, 2) mode index pairs (k, l) of the product unknowns.
+    dtype : the rows' dtype, float64 (phase form) or complex128 (complex form).
     """
 
     def __init__(self, n_modes: int, form: str = "phase", planet: bool = False, quadratic: bool = True,
@@ -50,7 +51,6 @@ class RegressionForm:
         k = int(n_modes)
         self.n_modes, self.form, self.planet = k, form, bool(planet)
         self.quadratic, self.second_order = bool(quadratic), bool(second_order)
-        self.dtype = np.float32 if form == "phase" else np.complex64
         if form == "phase":
             pairs = np.array(np.triu_indices(k)).T if quadratic else np.empty((0, 2), int)
         else:
@@ -73,9 +73,8 @@ class RegressionForm:
         # Field stack layout: [E_0, E_1..E_K, (E_planet), (E_kl for the second-order term)].
         self.planet_field = k + 1 if self.planet else None
         self._second_fields = np.arange(k + 1 + self.planet, k + 1 + self.planet + len(pairs))
-        self._weights = np.where(pairs[:, 0] == pairs[:, 1], 1.0, 2.0).astype(np.float32)[:, None]  # 2 - d_kl
-        # Rows of fill's split buffer holding (2 - d_kl) [Re E_l | Im E_l]: l, or l + K (doubled).
-        self._weighted_right = pairs[:, 1] + k * (pairs[:, 0] != pairs[:, 1])
+        self._weights = np.where(pairs[:, 0] == pairs[:, 1], 1.0, 2.0)  # 2 - d_kl
+        self.dtype = np.float64 if form == "phase" else np.complex128
 
     def modulators(self, basis: np.ndarray, planet_tilt: np.ndarray | None) -> np.ndarray:
         """(F, N, N) pupil modulators for :class:`rtfa.fields.FieldStack` in the layout above."""
@@ -86,68 +85,55 @@ class RegressionForm:
             stack.extend(basis[k] * basis[l] for k, l in self.products)
         return np.stack(stack).astype(np.complex128)
 
-    def allocate(self, n_pixels: int) -> dict:
-        """Scratch buffers for :meth:`fill` and their views (made once per accumulator)."""
-        k, n_p = self.n_modes, len(self.products)
-        split = np.empty((2 * k, 2 * n_pixels), np.float32)  # [Re E_k | Im E_k], then twice that
-        left = np.empty((n_p, 2 * n_pixels), np.float32)
-        return {
-            "split": split, "split_re": split[:k, :n_pixels], "split_im": split[:k, n_pixels:],
-            "split_single": split[:k], "split_double": split[k:],
-            "left": left, "left_re": left[:, :n_pixels], "left_im": left[:, n_pixels:],
-            "right": np.empty((n_p, 2 * n_pixels), np.float32),
-            "probe": np.empty(n_pixels, np.complex64),
-            "cross": np.empty((k, n_pixels), np.complex64),
-            "second": np.empty((n_p, n_pixels), np.complex64),
-        }
-
-    def fill(self, fields: np.ndarray, out: np.ndarray, scratch: dict) -> None:
-        """Write one frame's rows h, unknown-major (n_unknowns, n_pixels), into ``out`` from the
-        fields (F, n_pixels): every block is a run of whole contiguous rows, no transposes."""
+    def rows(self, fields: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Rows h, unknown-major (n_unknowns, ...), photons per unit unknown, of frames whose
+        fields (F, ...) (sqrt photons, the stack layout above on the first axis) are given;
+        written into ``out`` (of ``dtype``: real for the phase form, complex for the complex
+        form) if given. Every block is a run of whole planes; products go one mode k at a time
+        (the pairs (k, l >= k), or (k, all l), are consecutive planes)."""
+        fields = np.asarray(fields)
+        if out is None:
+            out = np.empty((self.n_unknowns,) + fields.shape[1:], self.dtype)
         k = self.n_modes
-        e0, modes = fields[0], fields[1 : k + 1]
         if self.planet:
             planet = fields[self.planet_field]
-            row = out[self.planet_column]
-            np.multiply(planet.real, planet.real, out=row, casting="same_kind")
-            row += planet.imag * planet.imag
-        cross, probe = scratch["cross"], scratch["probe"]
-        if self.form == "phase":
-            # 2 Re(i conj(E_0) E_k) = Re((2i conj(E_0)) E_k)
-            np.multiply(np.conj(e0, out=probe), 2j, out=probe)
-            np.multiply(modes, probe, out=cross)
-            np.copyto(out[self._linear], cross.real)
-        else:
-            # i conj(E_0) E_k is conj(b_k); its conjugate b_k multiplies a*.
-            linear = out[self._linear]
-            np.multiply(np.conj(e0, out=probe), 1j, out=probe)
-            np.multiply(modes, probe, out=linear)
-            np.conjugate(linear, out=out[self._conjugate])
-        if not self.quadratic:
-            return
+            out[self.planet_column] = planet.real**2 + planet.imag**2
         if self.form == "complex":
-            # C_kl = conj(E_k) E_l for all (k, l), row-major over (k, l).
-            np.multiply(np.conj(modes)[:, np.newaxis, :], modes[np.newaxis, :, :],
-                        out=out[self._quadratic].reshape(k, k, -1))
-            return
-        # (2 - d_kl) Re(conj(E_k) E_l) = (2 - d_kl) (Re E_k Re E_l + Im E_k Im E_l) for the (k <= l)
-        # pairs: gather the pairs' rows of [Re | Im] (the right factor from the doubled copy where
-        # k != l), multiply, fold the halves straight into the output rows.
-        left = scratch["left"]
-        np.copyto(scratch["split_re"], modes.real)
-        np.copyto(scratch["split_im"], modes.imag)
-        np.multiply(scratch["split_single"], 2.0, out=scratch["split_double"])
-        np.take(scratch["split"], self.products[:, 0], axis=0, out=left, mode="clip")
-        np.take(scratch["split"], self._weighted_right, axis=0, out=scratch["right"], mode="clip")
-        np.multiply(left, scratch["right"], out=left)
+            # i conj(E_0) E_k is conj(b_k); its conjugate b_k multiplies a*. C_kl = conj(E_k) E_l.
+            modes = fields[1 : k + 1]
+            np.multiply(modes, 1j * np.conj(fields[0]), out=out[self._linear])
+            np.conjugate(out[self._linear], out=out[self._conjugate])
+            for j in range(k if self.quadratic else 0):
+                first = self._quadratic.start + j * k
+                np.multiply(np.conj(modes[j]), modes, out=out[first : first + k])
+            return out
+        re, im = np.ascontiguousarray(fields.real), np.ascontiguousarray(fields.imag)
+        # 2 Re(i conj(E_0) E_k) = -2 Im(conj(E_0) E_k) = -2 (Re E_0 Im E_k - Im E_0 Re E_k)
+        linear = out[self._linear]
+        np.multiply(im[1 : k + 1], re[0], out=linear)
+        linear -= re[1 : k + 1] * im[0]
+        linear *= -2.0
+        if not self.quadratic:
+            return out
+        # (2 - d_kl) Re(conj(E_k) E_l) = (2 - d_kl) (Re E_k Re E_l + Im E_k Im E_l), k <= l:
+        # 2 Re E_k (2 Re E_l) ... for the run l >= k, then the diagonal (first) plane halved.
         products = out[self._quadratic]
-        np.add(scratch["left_re"], scratch["left_im"], out=products)
+        doubled_re, doubled_im = 2.0 * re[1 : k + 1], 2.0 * im[1 : k + 1]
+        scratch = np.empty_like(doubled_re)
+        first = 0
+        for j in range(k):
+            run, extra = products[first : first + k - j], scratch[: k - j]
+            np.multiply(re[1 + j], doubled_re[j:], out=run)
+            np.multiply(im[1 + j], doubled_im[j:], out=extra)
+            run += extra
+            run[0] *= 0.5
+            first += k - j
         if self.second_order:
-            second = scratch["second"]
-            np.take(fields, self._second_fields, axis=0, out=second, mode="clip")
-            second *= np.conj(e0)  # conj(E_0) E_kl
-            np.multiply(second.real, self._weights, out=scratch["left_re"])
-            products -= scratch["left_re"]
+            second = fields[self._second_fields]  # E_kl, the pairs' order
+            cross = re[0] * second.real + im[0] * second.imag  # Re(conj(E_0) E_kl)
+            cross *= self._weights.reshape((-1,) + (1,) * (cross.ndim - 1))
+            products -= cross
+        return out
 
     def min_frames(self, method: str, n_pixels: int) -> int:
         """Fewest frames a solver needs: PL/AL are minimum-norm (any T >= 1); the joint solve

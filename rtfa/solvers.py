@@ -1,7 +1,7 @@
 """Solvers of the accumulated regression: PL (per pixel), AL (pixel average) and joint.
 
 All three start from the per-pixel augmented normal matrices ``M_p = [H_p, y_p]^H [H_p, y_p]``
-(double-precision ``W^T W`` products over blocks of pixels of the stored rows), after scaling every column of H
+(double-precision ``W^T W`` products over blocks of pixels, the rows formed from the stored fields), after scaling every column of H
 to unit rms over the whole batch (equilibration; the joint normal matrix is the sum over pixels of
 the planet-eliminated M_p).
 
@@ -26,8 +26,8 @@ from rtfa.regression import RegressionForm
 
 METHODS = ("PL", "AL", "joint")
 RIDGE = 1e-10
-PIXEL_BLOCK = 16
-"""Pixels copied to pixel-major order at a time by the normal-matrix builder."""
+ROW_BLOCK_BYTES = 1 << 20
+"""Size of the block of rows (a few pixels, all frames) the normal-matrix builder forms at a time."""
 
 
 @dataclass(frozen=True)
@@ -78,37 +78,65 @@ class EstimateResult:
     operating point a_0 its linear block is the increment a - a_0 (coefficients are a_0 + it)."""
 
 
-def normal_matrices(rows: np.ndarray, y: np.ndarray, root_weights: np.ndarray | None = None,
-                    out: np.ndarray | None = None) -> np.ndarray:
+def _row_blocks(form: RegressionForm, fields: np.ndarray, extra: int = 0):
+    """(start, stop, block) over blocks of pixels of ``fields`` (P, T, F), any view:
+    ``block`` (n_unknowns + extra, B, T) in double precision, C-contiguous, holds the pixels'
+    rows h in its first n_unknowns planes (the caller fills the rest). B is chosen so that a
+    block is about ``ROW_BLOCK_BYTES`` (in cache); the buffers are reused."""
+    n_pix, frames, n_fields = fields.shape
+    planes = form.n_unknowns + extra
+    per_pixel = planes * frames * np.dtype(form.dtype).itemsize
+    size = int(np.clip(ROW_BLOCK_BYTES // max(per_pixel, 1), 1, n_pix))
+    gathered = np.empty(n_fields * size * frames, np.complex128)
+    work = np.empty(planes * size * frames, form.dtype)
+    for start in range(0, n_pix, size):
+        stop = min(start + size, n_pix)
+        count = (stop - start) * frames
+        block = work[: planes * count].reshape(planes, stop - start, frames)
+        source = gathered[: n_fields * count].reshape(n_fields, stop - start, frames)
+        np.copyto(source, fields[start:stop].transpose(2, 0, 1))
+        form.rows(source, out=block[: form.n_unknowns])
+        yield start, stop, block
+
+
+def normal_matrices(form: RegressionForm, fields: np.ndarray, y: np.ndarray, root_weights: np.ndarray | None = None,
+                    out: np.ndarray | None = None, accumulate: bool = False) -> np.ndarray:
     """Per-pixel augmented normal matrices M_p = W_p^H W_p, W_p = [H_p, y_p] (rows weighted by
     ``root_weights`` (P, T) if given), (P, U+1, U+1) in double precision, photons^2.
 
-    ``out`` given: the rows' contribution is ADDED to it (the accumulator's cache of the rows
-    already reduced), else a new array is returned. ``rows`` (P, T, U) may be any view (the
-    accumulator's is pixel-last in memory): blocks of ``PIXEL_BLOCK`` pixels are gathered into
-    one double-precision (B, T, U+1) work array (whole cache lines, in cache) and multiplied by
-    one batched ``W^T @ W`` (numpy runs SYRK for a real array times its own transpose, and
-    releases the GIL: a solve in a background thread does not hold up ``add``). No (P, T, U)
-    double-precision copy is made.
+    The rows H_p are formed here from the stored fields (P, T, F) (any view: the accumulator's
+    is pixel-last in memory), a block of pixels at a time into one (U+1, B, T) work array (in
+    cache), and multiplied by one batched ``W^H W`` (numpy runs SYRK for a real array times its
+    own transpose, and releases the GIL: a solve in a background thread does not hold up
+    ``add``). They are written into ``out`` if given (a new array otherwise); with
+    ``accumulate`` they are ADDED to it (the accumulator's cache of the frames already reduced).
     """
-    n_pix, frames, u = rows.shape
-    dtype = np.result_type(rows.dtype, np.float64)
+    n_pix, frames, _ = fields.shape
+    u = form.n_unknowns
     if out is None:
-        out = np.zeros((n_pix, u + 1, u + 1), dtype)
+        out = np.empty((n_pix, u + 1, u + 1), form.dtype)
     if frames == 0:
+        if not accumulate:
+            out[...] = 0
         return out
-    work = np.empty((min(PIXEL_BLOCK, n_pix), frames, u + 1), dtype)
-    product = np.empty((min(PIXEL_BLOCK, n_pix), u + 1, u + 1), dtype)
-    for start in range(0, n_pix, PIXEL_BLOCK):
-        stop = min(start + PIXEL_BLOCK, n_pix)
-        block, gram = work[: stop - start], product[: stop - start]
-        block[..., :u] = rows[start:stop]
-        block[..., u] = y[start:stop]
+    for start, stop, block in _row_blocks(form, fields, extra=1):
+        block[u] = y[start:stop]
         if root_weights is not None:
-            block *= root_weights[start:stop, :, None]
+            block *= root_weights[start:stop]
         left = np.conj(block) if np.iscomplexobj(block) else block
-        np.matmul(left.transpose(0, 2, 1), block, out=gram)
-        out[start:stop] += gram
+        product = np.matmul(left.transpose(1, 0, 2), block.transpose(1, 2, 0),
+                            out=None if accumulate else out[start:stop])
+        if accumulate:
+            out[start:stop] += product
+    return out
+
+
+def _predicted(form: RegressionForm, fields: np.ndarray, x_pix: np.ndarray) -> np.ndarray:
+    """Re(h . x_p) (P, T), photons: the model intensity minus A, for per-pixel unknowns (P, U)."""
+    n_pix, frames, _ = fields.shape
+    out = np.empty((n_pix, frames))
+    for start, stop, block in _row_blocks(form, fields):
+        out[start:stop] = np.real(np.einsum("ubt,bu->bt", block, x_pix[start:stop]))
     return out
 
 
@@ -203,22 +231,23 @@ def _consistency(form: RegressionForm, x: np.ndarray) -> dict:
     return out
 
 
-def solve_rows(form: RegressionForm, rows: np.ndarray, y: np.ndarray, model_intensity: np.ndarray,
-               method: str, weighting: bool = False, pixel: int | None = None, normals: np.ndarray | None = None):
-    """Solve stored rows (P, T, U), y (P, T) and A (P, T) by ``method``.
+def solve_fields(form: RegressionForm, fields: np.ndarray, y: np.ndarray, model_intensity: np.ndarray,
+                 method: str, weighting: bool = False, pixel: int | None = None, normals: np.ndarray | None = None):
+    """Solve the regression of stored fields (P, T, F), y (P, T) and A (P, T) by ``method``.
 
-    ``normals``: the unweighted :func:`normal_matrices` of exactly these rows and y, if already
+    ``normals``: the unweighted :func:`normal_matrices` of exactly these fields and y, if already
     built (the accumulator's incremental cache); built here otherwise. With ``weighting`` the
-    reweighted pass is always rebuilt from the rows (its weights depend on the first solve).
+    reweighted pass is always rebuilt from the fields (its weights depend on the first solve).
 
     Returns (x, x_per_pixel, cond, residual_rms, underdetermined): x the reported (U,) unknowns
     in physical units, x_per_pixel (P, U).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    n_pix, frames, n_unk = rows.shape
+    n_pix, frames, _ = fields.shape
+    n_unk = form.n_unknowns
     if normals is None:
-        normals = normal_matrices(rows, y)
+        normals = normal_matrices(form, fields, y)
     # Equilibration: every column of H to unit rms over the batch, sum_p diag(G_p) = sum |h|^2.
     power = np.real(np.einsum("pii->i", normals[:, :n_unk, :n_unk]))
     scale = np.sqrt(power / (n_pix * frames))
@@ -233,9 +262,9 @@ def solve_rows(form: RegressionForm, rows: np.ndarray, y: np.ndarray, model_inte
     x_pix, cond, ssr = run(normals)
     if weighting:
         y = y.astype(np.float64)
-        predicted = model_intensity + np.real(np.einsum("ptu,pu->pt", rows, x_pix))
-        x_pix, cond, _ = run(normal_matrices(rows, y, np.sqrt(1.0 / np.maximum(predicted, 1.0))))
-        ssr = np.sum((y - np.real(np.einsum("ptu,pu->pt", rows, x_pix))) ** 2)
+        predicted = model_intensity + _predicted(form, fields, x_pix)
+        x_pix, cond, _ = run(normal_matrices(form, fields, y, np.sqrt(1.0 / np.maximum(predicted, 1.0))))
+        ssr = np.sum((y - _predicted(form, fields, x_pix)) ** 2)
     residual = float(np.sqrt(ssr / (n_pix * frames)))
     if method == "PL":
         x = x_pix[n_pix // 2 if pixel is None else pixel]

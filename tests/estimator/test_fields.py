@@ -40,6 +40,20 @@ def test_e0_and_ek_match_exact_coronagraphic_fields(bench, basis, double_fields)
     assert relative_error(fields[3], derivative) < 1e-6
 
 
+def test_fields_written_into_a_given_buffer(bench, model, basis):
+    stack = FieldStack(model, np.concatenate([np.ones((1, 64, 64)), basis]))
+    phase = bench.residual_phases(1)[0]
+    expected = stack.compute(phase).copy()
+    store = np.zeros((3,) + expected.shape, expected.dtype)
+    assert np.shares_memory(stack.compute(phase, out=store[1]), store[1])
+    np.testing.assert_array_equal(store[1], expected)
+    assert not store[0].any() and not store[2].any()
+    with pytest.raises(ValueError, match="C-contiguous complex64 array of shape"):
+        stack.compute(phase, out=store[:, 0])
+    with pytest.raises(ValueError, match="complex64"):
+        stack.compute(phase, out=np.zeros(expected.shape, np.complex128))
+
+
 def test_single_precision_fields_agree_with_double(bench, basis, double_fields, model):
     _, double = double_fields
     single = FieldStack(model, np.concatenate([np.ones((1, 64, 64)), basis]))

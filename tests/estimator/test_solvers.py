@@ -80,6 +80,38 @@ def test_consistency_checks_can_fail():
     assert checks["diagonal_imaginary"] > 0.5 and checks["product_mismatch"] > 0.1
 
 
+@pytest.mark.parametrize("form_name, planet, second_order", [("phase", True, True), ("phase", False, False),
+                                                           ("complex", True, False)])
+def test_rows_are_the_papers_h_of_the_fields(form_name, planet, second_order):
+    """h from the fields (F, T, P), checked pair by pair against the definitions: phase form
+    [|E_p|^2, 2 Re(i conj(E_0) E_k), (2 - d_kl) Re(conj(E_k) E_l) - (2 - d_kl) Re(conj(E_0) E_kl)];
+    complex form [|E_p|^2, i conj(E_0) E_k, its conjugate, conj(E_k) E_l]."""
+    k = 3
+    form = RegressionForm(k, form_name, planet=planet, second_order=second_order)
+    n_fields = 1 + k + planet + (len(form.products) if second_order else 0)
+    rng = np.random.default_rng(3)
+    fields = rng.standard_normal((n_fields, 5, 7)) + 1j * rng.standard_normal((n_fields, 5, 7))
+    rows = form.rows(fields)
+    assert rows.shape == (form.n_unknowns, 5, 7) and rows.dtype == form.dtype
+    e0 = fields[0]
+    if planet:
+        np.testing.assert_allclose(rows[form.planet_column], np.abs(fields[form.planet_field]) ** 2)
+    for j, column in enumerate(form.linear_columns):
+        cross = 1j * np.conj(e0) * fields[1 + j]
+        np.testing.assert_allclose(rows[column], 2 * cross.real if form_name == "phase" else cross)
+        if form_name == "complex":
+            np.testing.assert_allclose(rows[form.conjugate_columns[j]], np.conj(cross))
+    for n, ((kk, ll), column) in enumerate(zip(form.products, form.product_columns)):
+        product = np.conj(fields[1 + kk]) * fields[1 + ll]
+        if form_name == "complex":
+            np.testing.assert_allclose(rows[column], product)
+            continue
+        expected = (2 - (kk == ll)) * product.real
+        if second_order:
+            expected -= (2 - (kk == ll)) * np.real(np.conj(e0) * fields[1 + k + planet + n])
+        np.testing.assert_allclose(rows[column], expected, atol=1e-12)
+
+
 def test_log_amplitude_sign(bench, basis, model):
     """A pure amplitude aberration P e^{chi}: the complex form returns Im(a) = -chi."""
     residuals = bench.residual_phases(150)
