@@ -20,7 +20,7 @@ import numpy as np
 
 from simulators.bench import WavefrontSource
 from streams import Stream
-from streams.stream import pid_alive
+from streams.stream import holds_stream
 
 from .base import Service, State
 from .config import PROGRESS_KEYWORD, bench_config, channel_name
@@ -63,7 +63,9 @@ class SimWFS(Service):
         return True
 
     def _armed(self) -> bool:
-        return all(any((p > 0 and pid_alive(p)) for p in s.reader_pids()) for s in (self.wfs, self.truth))
+        """True when both streams have a live reader (a process that maps the stream: a PID
+        reused by another process after a reader died does not start the clock)."""
+        return all(any(p > 0 and holds_stream(p, s) for p in s.reader_pids()) for s in (self.wfs, self.truth))
 
     def step(self) -> None:
         cfg = self.config.sim_wfs

@@ -3,6 +3,9 @@
 Every part is the real one (sim-wfs, sim-camera, dm-sink, worker classes on real streams in a
 private MILK_SHM_DIR); stepping them in turn makes each frame's path deterministic and fast.
 """
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -112,6 +115,31 @@ def bench_factory(tmp_path, monkeypatch, fast):
 
 def _write(stream, value, n):
     stream.write(np.full(stream.shape, value, stream.dtype), cnt0=n)
+
+
+def test_the_wfs_clock_waits_for_readers_that_map_its_streams(tmp_path, monkeypatch, fast):
+    """sim-wfs starts its clock only when both its streams have a reader; a slot naming a live
+    process that does not map the stream (a PID reused after a reader died) is not one."""
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    (tmp_path / "run").mkdir()
+    config = load(overrides=[f'run.run_dir="{tmp_path / "run"}"', *fast, "sim_wfs.rate_hz=0", "sim_wfs.max_lead=0"])
+    wfs = SimWFS(config)
+    assert wfs.connect()
+    stranger = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        for s in (wfs.wfs, wfs.truth):
+            s._read_pid[0] = stranger.pid
+        wfs.step()
+        assert wfs._clock_start is None and wfs.wfs.cnt0 == 0
+        readers = [Stream.open(s.name).reader() for s in (wfs.wfs, wfs.truth)]
+        wfs.step()
+        assert wfs._clock_start is not None and wfs.wfs.cnt0 == 1
+        for r in readers:
+            r.close()
+    finally:
+        stranger.kill()
+        stranger.wait()
+        wfs.shutdown()
 
 
 def test_frames_pair_by_number_never_by_arrival_order(tmp_path, monkeypatch, fast):
