@@ -115,8 +115,9 @@ class RegressionForm:
         linear *= -2.0
         if not self.quadratic:
             return out
-        # (2 - d_kl) Re(conj(E_k) E_l) = (2 - d_kl) (Re E_k Re E_l + Im E_k Im E_l), k <= l:
-        # 2 Re E_k (2 Re E_l) ... for the run l >= k, then the diagonal (first) plane halved.
+        # (2 - d_kl) Re(conj(E_k) E_l) = (2 - d_kl) (Re E_k Re E_l + Im E_k Im E_l), k <= l: mode
+        # k's run of pairs (k, l >= k) is Re E_k (2 Re E_l) + Im E_k (2 Im E_l), its first
+        # (diagonal, l = k) plane then halved.
         products = out[self._quadratic]
         doubled_re, doubled_im = 2.0 * re[1 : k + 1], 2.0 * im[1 : k + 1]
         scratch = np.empty_like(doubled_re)

@@ -1,9 +1,9 @@
 """Solvers of the accumulated regression: PL (per pixel), AL (pixel average) and joint.
 
 All three start from the per-pixel augmented normal matrices ``M_p = [H_p, y_p]^H [H_p, y_p]``
-(double-precision ``W^T W`` products over blocks of pixels, the rows formed from the stored fields), after scaling every column of H
-to unit rms over the whole batch (equilibration; the joint normal matrix is the sum over pixels of
-the planet-eliminated M_p).
+(double-precision ``W^T W`` products over blocks of pixels, the rows formed from the stored
+fields), after scaling every column of H to unit rms over the whole batch (equilibration; the
+joint normal matrix is the sum over pixels of the planet-eliminated M_p).
 
 - PL: each pixel alone, minimum-norm least squares (paper Sec. 2). Computed as the ridge limit
   ``(G + eps * mean(diag G) I)^-1 H^H y`` with eps = 1e-10 on the equilibrated columns, which is
