@@ -29,6 +29,7 @@ RELINK_POLL_S = 0.2     # longest single semaphore wait before the reader checks
 PERIOD_STEPS = 15       # frame steps whose median is an anticipating reader's writer period
 _NS = 1_000_000_000
 _HEAD_SPINS = 20000     # reads of a header held mid-write before giving up and waiting instead
+_KEYWORD_READ_TRIES = 10000   # reads of a keyword slot that changed meanwhile before giving up
 
 # Indices of the header fields the hot paths touch, in views of the mapping cast to bytes ('B'),
 # 32-bit ('I') and 64-bit ('Q' counters, 'q' timespecs) words: set once, no ctypes object per call.
@@ -172,8 +173,9 @@ class FrameInfo:
 class Keywords(MutableMapping):
     """The stream's keyword slots as a mapping: int → 'L', float → 'D', str (≤ 15 chars) → 'S'.
 
-    Writes make the slot's ``cnt`` odd while in progress and bump it again when done; readers
-    retry while it is odd or changed (nothing locks keyword writes).
+    Nothing locks keyword writes. As in ImageStreamIO, a write bumps the slot's ``cnt`` once,
+    when done (so its parity means nothing: milk writers leave it odd or even); a read is retried
+    while ``cnt`` changes across it.
     """
 
     def __init__(self, slots, stream_name: str):
@@ -189,10 +191,8 @@ class Keywords(MutableMapping):
 
     def _read(self, i: int):
         kw = self._slots[i]
-        while True:
+        for _ in range(_KEYWORD_READ_TRIES):
             before = kw.cnt
-            if before % 2:
-                continue
             kind = kw.type
             if kind == b"L":
                 value = kw.value.numl
@@ -203,6 +203,8 @@ class Keywords(MutableMapping):
             comment = kw.comment.decode("ascii", "replace")
             if kw.cnt == before:
                 return value, comment
+        raise StreamError(f"stream '{self._stream_name}': keyword slot {i} changed during each of "
+                          f"{_KEYWORD_READ_TRIES} reads (a writer rewriting it without pause?)")
 
     def __getitem__(self, name: str):
         i = self._index(name)
@@ -241,7 +243,6 @@ class Keywords(MutableMapping):
                                   "slots are used; create it with more keywords")
             i = free[0]
         kw = self._slots[i]
-        kw.cnt += 1
         kw.name = name.encode()
         if isinstance(value, str):
             kw.value.valstr = value.encode()
@@ -261,7 +262,6 @@ class Keywords(MutableMapping):
         if i is None:
             raise KeyError(f"stream '{self._stream_name}' has no keyword {name!r}")
         kw = self._slots[i]
-        kw.cnt += 1
         kw.type = b"N"
         kw.cnt += 1
 
@@ -564,16 +564,24 @@ class Stream:
         """
         slot = position % self.ring
         w = slot * _MD_WORDS
-        mdQ, mdq, hQ = self._mdQ, self._mdq, self._hQ
+        mdQ, mdq, hQ, hq = self._mdQ, self._mdq, self._hQ, self._hq
         cnt_before = mdQ[w + _MD_CNT0]
         out[...] = self._cb_slots[slot]
         atime_ns = mdq[w + _MD_ATIME] * _NS + mdq[w + _MD_ATIME + 1]
         writetime_ns = mdq[w + _MD_WRITETIME] * _NS + mdq[w + _MD_WRITETIME + 1]
+        # ImageStreamIO's UpdateIm leaves the ring metadata at 0: the header's times are then
+        # this frame's while it is the newest (checked with it below), unknown (0) otherwise.
+        header_times = not writetime_ns and position == head[0]
+        if header_times:
+            atime_ns = hq[_ATIME] * _NS + hq[_ATIME + 1]
+            writetime_ns = hq[_WRITETIME] * _NS + hq[_WRITETIME + 1]
         cnt = mdQ[w + _MD_CNT0]
         if self._hB[_WRITE] or hQ[_CNT0] != head[1]:
             head = self._head()
             if head is None or cnt != cnt_before or head[0] >= position + self.ring:
                 return None
+            if header_times:   # the header has moved on to a newer frame
+                atime_ns = writetime_ns = 0
         if cnt == 0:  # a C writer that does not fill the ring metadata
             cnt = head[1] - (head[0] - position)
         return FrameInfo(cnt, atime_ns, writetime_ns)

@@ -106,7 +106,7 @@ def test_write_fields_ring_and_keywords_in_bytes(shm):
     assert struct.unpack_from("<d", raw, kw + 24)[0] == 0.001
     assert struct.unpack_from("<16sc", raw, kw + 128)[1] == b"L"
     assert struct.unpack_from("<q", raw, kw + 128 + 24)[0] == 7
-    assert struct.unpack_from("<Q", raw, kw + 40)[0] % 2 == 0   # cnt: bumped, not mid-write
+    assert struct.unpack_from("<Q", raw, kw + 40)[0] == 1   # cnt: bumped once per write
     s.close()
 
 

@@ -11,7 +11,8 @@ import pytest
 
 from streams import (NoFreeSemaphoreError, Stream, StreamChangedError, StreamError, semaphore,
                      shm_dir, stream_path)
-from streams.stream import FrameInfo, maps_file
+from streams import layout
+from streams.stream import _MD_WORDS, FrameInfo, maps_file
 
 
 def frame(shape, value, dtype="float32"):
@@ -163,6 +164,57 @@ def test_stuck_write_flag_is_never_returned(shm):
     assert r.read(0.5)[1].cnt0 == 1
     r.close()
     s.close()
+
+
+def test_keyword_counts_follow_imagestreamio(shm):
+    """A keyword write bumps cnt once, as ImageStreamIO documents, so a milk writer leaves it odd
+    as often as even: a read of an odd cnt returns at once (it once spun on it for ever); a slot
+    that changes during every read is an error, never a hang."""
+    s = Stream.create("kwcnt", shape=(2,), keywords=2)
+    s.keywords["GAIN"] = 42
+    slot = s.keywords._slots[0]
+    assert slot.cnt == 1
+    s.keywords["GAIN"] = 43
+    assert slot.cnt == 2
+    slot.cnt = 7                              # left odd by a C writer
+    got = []
+    reader = threading.Thread(target=lambda: got.append(Stream.open("kwcnt").keywords["GAIN"]), daemon=True)
+    reader.start()
+    reader.join(5.0)
+    assert got == [43]
+
+    class Restless:                           # a slot whose cnt moves at every look
+        def __init__(self, real):
+            self.__dict__["real"], self.__dict__["reads"] = real, 0
+
+        def __getattr__(self, name):
+            if name == "cnt":
+                self.__dict__["reads"] += 1
+                return self.reads
+            return getattr(self.real, name)
+
+    s.keywords._slots = [Restless(slot), s.keywords._slots[1]]
+    with pytest.raises(StreamError, match="keyword slot 0 changed during each of"):
+        s.keywords["GAIN"]
+
+
+def test_ring_frames_of_a_writer_that_leaves_the_ring_metadata_empty(shm):
+    """ImageStreamIO's UpdateIm fills the ring slot but not its CBFRAMEMD (cnt0, times stay 0):
+    cnt0 is inferred from the ring position; the times are the header's for the newest frame and
+    unknown (0) for an older one, never another frame's."""
+    s = Stream.create("bare_ring", shape=(2,), ring=4)
+    r = Stream.open("bare_ring").reader()
+    for value in (1.0, 2.0):
+        s.write(frame((2,), value))
+        w = s._hI[layout.Header.CBindex.offset // 4] * _MD_WORDS
+        s._mdQ[w : w + _MD_WORDS] = memoryview(bytes(8 * _MD_WORDS)).cast("Q")
+    older, info_older = r.read(timeout=1.0)
+    newer, info_newer = r.read(timeout=1.0)
+    assert (older[0], info_older.cnt0, info_older.writetime_ns, info_older.atime_ns) == (1.0, 1, 0, 0)
+    assert (newer[0], info_newer.cnt0) == (2.0, 2)
+    _, header = s.latest()
+    assert info_newer.writetime_ns == header.writetime_ns > 0 and info_newer.atime_ns == header.atime_ns > 0
+    r.close()
 
 
 def test_keywords(shm):
