@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import glob
 import os
+import struct
 import time
 
 import numpy as np
@@ -68,10 +69,11 @@ def show_stream(name: str) -> str:
     """Header fields, section offsets, keywords and semaphore values of stream ``name``."""
     with Stream.open(name) as s:
         h = s.header
+        history = s.sections.data == layout.LEGACY_HISTORY_HEADER_SIZE   # the released 1.05 header
         lines = [f"stream {name}  ({s.path}, {os.path.getsize(s.path)} bytes)",
                  f"numpy shape {s.shape} [..., y, x], dtype {s.dtype}", "header:"]
         for field, _ in layout.Header._fields_:
-            if field == "cudaMemHandle":
+            if field == "cudaMemHandle" or (history and field == "imdatamemsize"):
                 continue
             value = getattr(h, field)
             if isinstance(value, layout.Timespec):
@@ -81,6 +83,10 @@ def show_stream(name: str) -> str:
             elif isinstance(value, bytes):
                 value = value.decode("ascii", "replace")
             lines.append(f"  {field:<15} {value}")
+        if history:   # wCBindex u32 @312, wCBcycle u64 @320, imdatamemsize u64 @328
+            for field, value in zip(("wCBindex", "wCBcycle", "imdatamemsize"),
+                                    struct.unpack_from("<I4xQQ", s._mm, 312)):
+                lines.append(f"  {field:<15} {value}")
         lines.append("sections (byte offsets):")
         for field, value in vars(s.sections).items():
             lines.append(f"  {field:<15} {value}")

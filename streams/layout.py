@@ -20,7 +20,13 @@ LEGACY_VERSIONS = ("1.04", "1.05")
 HEADER_SIZE = 384
 KEYWORD_SIZE = 128
 SEM_T_SIZE = 32             # sizeof(sem_t) on 64-bit glibc
-LEGACY_SEMFILE_SIZE = 208   # 1.0x SEMFILEDATA: char fname[200]; ino_t inode
+LEGACY_SEMFILE_SIZE = 208   # 1.0x SEMFILEDATA: ino_t inode; char fname[200]
+# ImageStreamIO 1.05 as released (commit 601cd0e8, checked against its compiled code): the header
+# has wCBindex (u32 @312) and wCBcycle (u64 @320) before imdatamemsize (@328) and cudaMemHandle,
+# 400 bytes in all, and the file ends with a write history of 100 FRAMEWRITEMD records (cnt0 u64,
+# wpid, writetime timespec: 32 bytes each). Earlier fields are at their 2.00 offsets.
+LEGACY_HISTORY_HEADER_SIZE = 400
+LEGACY_WRITE_HISTORY_SIZE = 100 * 32
 PROCTRACE_SIZE = 64
 CBFRAMEMD_SIZE = 48
 NB_PROCTRACE = 10
@@ -150,7 +156,7 @@ def header_size_from_shape(shape: tuple[int, ...]) -> tuple[int, int, int]:
 
 def compute_sections(nelement: int, itemsize: int, naxis: int, size, imagetype: int,
                      nkw: int, nsem: int, cbsize: int, nproctrace: int = NB_PROCTRACE,
-                     version: str = VERSION) -> Sections:
+                     version: str = VERSION, write_history: bool = False) -> Sections:
     """Offsets of every section after the header, as ImageStreamIO computes them.
 
     Parameters
@@ -160,8 +166,12 @@ def compute_sections(nelement: int, itemsize: int, naxis: int, size, imagetype: 
     imagetype : header imagetype flags (a temporal circular-buffer cube adds per-slice arrays).
     nkw, nsem, cbsize, nproctrace : keyword slots, semaphores, ring depth, proc-trace entries.
     version : "2.00" (sections rounded up to 8 bytes) or a legacy "1.0x" (packed).
+    write_history : (legacy) the released 1.05 layout: a 400-byte header and a write history
+        at the end of the file (see ``LEGACY_HISTORY_HEADER_SIZE``).
     """
     legacy = version in LEGACY_VERSIONS
+    if write_history and not legacy:
+        raise ValueError(f"write_history is a layout of legacy versions {LEGACY_VERSIONS}, not {version!r}")
     if legacy:
         def rnd(n: int) -> int:
             return n
@@ -169,7 +179,7 @@ def compute_sections(nelement: int, itemsize: int, naxis: int, size, imagetype: 
         def rnd(n: int) -> int:
             return (n + 7) & ~7
     datasize = nelement * itemsize
-    off = rnd(HEADER_SIZE)
+    off = rnd(LEGACY_HISTORY_HEADER_SIZE if write_history else HEADER_SIZE)
     data = off
     off += rnd(datasize)
     keywords = off
@@ -198,19 +208,23 @@ def compute_sections(nelement: int, itemsize: int, naxis: int, size, imagetype: 
     cb_data = off
     if cbsize > 0:
         off += rnd(datasize * cbsize)
+    if write_history:
+        off += LEGACY_WRITE_HISTORY_SIZE
     return Sections(data, keywords, semaphores, semlog, sem_read_pid, sem_write_pid, semctrl,
                     semstatus, proctrace, cb_metadata, cb_data, off)
 
 
-def sections_of(header: Header, version: str) -> Sections:
+def sections_of(header: Header, version: str, write_history: bool = False) -> Sections:
     """Sections of a mapped stream, from its header fields."""
     return compute_sections(header.nelement, DATATYPES[header.datatype].itemsize, header.naxis,
                             header.size, header.imagetype, header.NBkw, header.sem,
-                            header.CBsize, header.NBproctrace, version)
+                            header.CBsize, header.NBproctrace, version, write_history)
 
 
-def validate_header(header: Header, file_size: int, path: str) -> str:
-    """Check a mapped header against the file; return its version or raise StreamFormatError.
+def validate_header(header: Header, file_size: int, path: str) -> tuple[str, Sections]:
+    """Check a mapped header against the file; return its version and sections, or raise
+    StreamFormatError. A legacy file is matched, by its size, to the released 1.05 layout (write
+    history) or to the packed layout without one.
 
     Every message names the file and the field found wrong.
     """
@@ -234,14 +248,17 @@ def validate_header(header: Header, file_size: int, path: str) -> str:
         raise StreamFormatError(f"{path}: corrupt header: nelement={header.nelement} but "
                                 f"size={sizes} gives {nelement}")
     itemsize = DATATYPES[header.datatype].itemsize
-    if header.imdatamemsize not in (0, nelement * itemsize) or (
-            version == VERSION and header.imdatamemsize != nelement * itemsize):
+    # (a legacy header's imdatamemsize may sit elsewhere, or be 0: its file size decides)
+    if version == VERSION and header.imdatamemsize != nelement * itemsize:
         raise StreamFormatError(f"{path}: corrupt header: imdatamemsize={header.imdatamemsize}, "
                                 f"expected {nelement * itemsize}")
-    expected = sections_of(header, version).file_size
-    if file_size != expected:
-        raise StreamFormatError(f"{path}: file is {file_size} bytes but its header "
-                                f"(shape {tuple(reversed(sizes))}, sem={header.sem}, "
-                                f"NBkw={header.NBkw}, CBsize={header.CBsize}) implies "
-                                f"{expected} bytes: truncated or corrupt")
-    return version
+    layouts = [sections_of(header, version, history) for history in (
+        (True, False) if version in LEGACY_VERSIONS else (False,))]
+    for sections in layouts:
+        if sections.file_size == file_size:
+            return version, sections
+    expected = " or ".join(str(sections.file_size) for sections in layouts)
+    raise StreamFormatError(f"{path}: file is {file_size} bytes but its header "
+                            f"(version {version}, shape {tuple(reversed(sizes))}, sem={header.sem}, "
+                            f"NBkw={header.NBkw}, CBsize={header.CBsize}) implies "
+                            f"{expected} bytes: truncated or corrupt")

@@ -280,7 +280,8 @@ class Stream:
     Frames are numpy arrays of C-order shape (size[2], size[1], size[0]): a 2-D frame is [y, x].
     """
 
-    def __init__(self, path: str, fd: int, mm: mmap.mmap, version: str):
+    def __init__(self, path: str, fd: int, mm: mmap.mmap, version: str,
+                 sections: layout.Sections | None = None):
         self.path = path
         self.version = version
         self._fd = fd
@@ -288,7 +289,7 @@ class Stream:
         self._file_inode = os.fstat(fd).st_ino
         self._dev = os.fstat(fd).st_dev
         h = self._hdr = layout.Header.from_buffer(mm)
-        sec = self.sections = layout.sections_of(h, version)
+        sec = self.sections = sections or layout.sections_of(h, version)
         self.name = h.name.decode("ascii", "replace")
         self.shape = layout.numpy_shape(h.naxis, h.size)
         self.dtype = layout.DATATYPES[h.datatype]
@@ -393,14 +394,14 @@ class Stream:
                                         f"{layout.HEADER_SIZE}-byte header: truncated")
             mm = mmap.mmap(fd, size)
             try:
-                version = layout.validate_header(layout.Header.from_buffer_copy(mm), size, path)
+                version, sections = layout.validate_header(layout.Header.from_buffer_copy(mm), size, path)
             except BaseException:
                 mm.close()
                 raise
         except BaseException:
             os.close(fd)
             raise
-        return cls(path, fd, mm, version)
+        return cls(path, fd, mm, version, sections)
 
     def close(self) -> None:
         """Unmap the stream (the file stays)."""
