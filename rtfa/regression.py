@@ -103,7 +103,9 @@ class RegressionForm:
             modes = fields[1 : k + 1]
             np.multiply(modes, 1j * np.conj(fields[0]), out=out[self._linear])
             np.conjugate(out[self._linear], out=out[self._conjugate])
-            for j in range(k if self.quadratic else 0):
+            if not self.quadratic:
+                return out
+            for j in range(k):
                 first = self._quadratic.start + j * k
                 np.multiply(np.conj(modes[j]), modes, out=out[first : first + k])
             return out

@@ -3,11 +3,12 @@
 A solve (``rtfa.Snapshot.solve``: per-pixel SYRK and POSV through SciPy's BLAS/LAPACK wrappers)
 holds the GIL for most of its ~0.1 s; in a thread of the worker it delayed the frame loop's
 wake-ups by up to the interpreter's 5 ms switch interval (p99 ~4 ms measured while solving).
-:class:`SolverProcess` runs ``snapshot.solve(method)`` in a spawned child instead. The snapshot's
-large arrays (the per-frame fields, ~3 MB for T_c = 150, K = 14) travel out of band through the pipe as
-raw bytes (``os.write`` releases the GIL), the rest (model, basis, form: ~1 MB) pickled; the
-result comes back pickled with the child's CPU time on solves (``cpu_s``). The child runs at normal priority with ``run.blas_threads`` BLAS
-threads and exits when the worker closes it or dies (its pipe closes).
+:class:`SolverProcess` runs ``snapshot.solve(method)`` in a spawned child instead. The
+snapshot's large arrays (the per-frame fields, ~3 MB for T_c = 150, K = 14) travel out of band
+through the pipe as raw bytes (``os.write`` releases the GIL), the rest (model, basis, form:
+~1 MB) pickled; the result comes back pickled with the child's CPU time on solves (``cpu_s``).
+The child runs at normal priority with ``run.blas_threads`` BLAS threads and exits when the
+worker closes it or dies (its pipe closes).
 
 ``solve`` blocks its caller (the worker's background thread) until the result is back; it
 raises :class:`SolveError` with the child's exception type and message when the solve failed.

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import glob
 import os
-import struct
 import time
 
 import numpy as np
@@ -83,9 +82,10 @@ def show_stream(name: str) -> str:
             elif isinstance(value, bytes):
                 value = value.decode("ascii", "replace")
             lines.append(f"  {field:<15} {value}")
-        if history:   # wCBindex u32 @312, wCBcycle u64 @320, imdatamemsize u64 @328
+        if history:
+            offset, fields = layout.LEGACY_HISTORY_FIELDS
             for field, value in zip(("wCBindex", "wCBcycle", "imdatamemsize"),
-                                    struct.unpack_from("<I4xQQ", s._mm, 312)):
+                                    fields.unpack_from(s._mm, offset)):
                 lines.append(f"  {field:<15} {value}")
         lines.append("sections (byte offsets):")
         for field, value in vars(s.sections).items():

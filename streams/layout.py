@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,7 @@ LEGACY_SEMFILE_SIZE = 208   # 1.0x SEMFILEDATA: ino_t inode; char fname[200]
 # 400 bytes in all, and the file ends with a write history of 100 FRAMEWRITEMD records (cnt0 u64,
 # wpid, writetime timespec: 32 bytes each). Earlier fields are at their 2.00 offsets.
 LEGACY_HISTORY_HEADER_SIZE = 400
+LEGACY_HISTORY_FIELDS = (312, struct.Struct("<I4xQQ"))   # offset, (wCBindex, wCBcycle, imdatamemsize)
 LEGACY_WRITE_HISTORY_SIZE = 100 * 32
 PROCTRACE_SIZE = 64
 CBFRAMEMD_SIZE = 48

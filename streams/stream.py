@@ -699,9 +699,8 @@ class Reader:
         self._seen_cnt0 = -1       # cnt0 seen by the last attempt to read (spin polls for change)
         # Anticipating reads: (cnt0, writetime) of the last frame returned, the last frame
         # steps (ns), the writer's period (their median) and the next frame's due writetime.
-        self._last_write = None
         self._steps = deque(maxlen=PERIOD_STEPS)
-        self._period_ns = self._due_ns = 0
+        self._forget_cadence()
         self._claim_slot()
         self._start_at_current()
 
