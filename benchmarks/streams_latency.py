@@ -10,7 +10,9 @@
    to the floor of the same hand-off done with bare semaphores (no stream code: one ctypes
    sem_post, one sem_timedwait or a poll of a counter), and the ratio of the p50s; then the
    anticipating reader (``read(anticipate=...)``: asleep except around each expected frame).
-   Each reader reports the CPU it used (process time / wall time).
+   Each reader reports the CPU it used (process time / wall time), and how the latency splits
+   at the frame's writetime (stamped inside ``write`` after both copies, just before cnt0 is
+   bumped): the writer's own ``write`` up to it, then the hand-off to the reader's return.
 3. Maximum sustained rate with one reader, per ring depth: a run passes when the reader got
    every frame written, in order (cnt0 + 1 each time) and lost none. The free-running writer is
    tried first; when it loses frames the rate is bisected between a passing and a failing one.
@@ -158,6 +160,7 @@ def reader_main(name: str, frames: int, spin: float, anticipate: float, keep_lat
     out = np.empty(SHAPE, np.float32)
     print("ready", flush=True)
     lat = np.empty(frames if keep_latency else 0, np.int64)
+    after_write = np.empty_like(lat)              # reader's return - writetime
     n = disorder = 0
     last = None
     clock = time.clock_gettime_ns
@@ -168,14 +171,17 @@ def reader_main(name: str, frames: int, spin: float, anticipate: float, keep_lat
         except TimeoutError:
             break
         if keep_latency:
-            lat[n] = clock(time.CLOCK_REALTIME) - info.atime_ns
+            now = clock(time.CLOCK_REALTIME)
+            lat[n] = now - info.atime_ns
+            after_write[n] = now - info.writetime_ns
         if last is not None and info.cnt0 != last + 1 + info.lost:
             disorder += 1                     # a frame out of order (skips are in lost)
         last = info.cnt0
         n += 1
     cpu = (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)
     print(json.dumps({"n": n, "lost": r.lost, "disorder": disorder, "cpu": cpu,
-                      "lat_ns": lat[:n].tolist()}), flush=True)
+                      "lat_ns": lat[:n].tolist(), "after_write_ns": after_write[:n].tolist()}),
+          flush=True)
 
 
 def start_reader(name, frames, spin, anticipate, keep_latency):
@@ -283,6 +289,11 @@ def report_reader(written: int, got: dict) -> None:
     print(f"  Stream -> Reader, {got['n']} of {written} received, {got['lost']} lost, "
           f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}  "
           f"reader CPU {got['cpu']:.0%}")
+    if got["n"]:
+        lat, after = np.array(got["lat_ns"]), np.array(got["after_write_ns"])
+        print(f"    split at writetime, p50s: the writer's write() up to it "
+              f"{np.median(lat - after) / 1e3:5.1f} us, then to the reader's return "
+              f"{np.median(after) / 1e3:5.1f} us")
 
 
 def latency(args):
