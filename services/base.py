@@ -31,6 +31,9 @@ from datetime import datetime, timezone
 from . import sdnotify
 
 PRIORITIES = ("ERROR", "WARNING", "NOTICE", "INFO", "DEBUG")
+# the CPUs this process was started on (systemd CPUAffinity=, taskset, a cgroup's cpuset),
+# read before any [cpus] pinning narrows them
+LAUNCH_CPUS = frozenset(os.sched_getaffinity(0))
 
 
 class State(enum.IntEnum):

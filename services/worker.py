@@ -40,8 +40,8 @@ from rtfa.optics import PupilGrid, fourier_mode, zernike_basis
 from simulators.camera import bench_pupil, star_photons_per_frame
 from streams import Stream
 
-from .base import (Disconnected, Service, State, background_priority, normal_priority,
-                   state_dir_of)
+from .base import (LAUNCH_CPUS, Disconnected, Service, State, background_priority,
+                   normal_priority, state_dir_of)
 from .config import PROGRESS_KEYWORD, AlgorithmConfig, channel_name, cpu_list
 from .control import Setting
 from .dm_sink import dm_command_shape, dm_stats, dm_support
@@ -79,12 +79,12 @@ def search_basis(config) -> np.ndarray:
 
 
 def solver_cpus(cpus) -> set[int] | None:
-    """CPUs of the solver process (``cpus`` the [cpus] section): ``cpus.solver``, else any CPU
-    when the worker is pinned (a solve must not be confined to the frame loop's core), else
-    None (inherited)."""
+    """CPUs of the solver process (``cpus`` the [cpus] section): ``cpus.solver``, else, when
+    the worker is pinned, every CPU the worker was started on (a solve must not be confined to
+    the frame loop's core), else None (inherited)."""
     if cpus.solver:
         return cpu_list(cpus.solver)
-    return set(range(os.cpu_count())) if cpus.worker else None
+    return set(LAUNCH_CPUS) if cpus.worker else None
 
 
 class LatencyHistogram:

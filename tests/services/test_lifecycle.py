@@ -110,12 +110,24 @@ def test_cpus_pin_a_service_and_a_list_of_no_allowed_cpu_fails_at_configure(depl
     assert "cpus.dm_sink = '4095'" in bad.stderr and "allows CPUs" in bad.stderr
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_a_pinned_workers_solver_gets_the_cpus_the_worker_was_started_on_not_the_machines():
+    """Started on one CPU (taskset, systemd CPUAffinity=), the solver must not be offered others."""
+    cpu = max(os.sched_getaffinity(0))
+    probe = ("from services.config import CpusConfig; from services.worker import solver_cpus; "
+             f"print(sorted(solver_cpus(CpusConfig(worker='{cpu}'))))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         timeout=60, preexec_fn=lambda: os.sched_setaffinity(0, {cpu}))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"[{cpu}]"
+
+
 def test_a_pinned_workers_solver_may_use_any_cpu_unless_cpus_solver_pins_it():
     from services.config import CpusConfig
     from services.solver import SolverProcess
     from services.worker import solver_cpus
     assert solver_cpus(CpusConfig()) is None
-    assert solver_cpus(CpusConfig(worker="0")) == set(range(os.cpu_count()))
+    assert solver_cpus(CpusConfig(worker="0")) == os.sched_getaffinity(0)
     cpu = min(os.sched_getaffinity(0))
     assert solver_cpus(CpusConfig(worker="0", solver=str(cpu))) == {cpu}
     solver = SolverProcess(cpus={cpu})
