@@ -8,7 +8,8 @@
    stamps atime = CLOCK_REALTIME just before ``write``; the reader subtracts it from
    CLOCK_REALTIME when ``read`` returns. For the blocking reader and the spinning one, each next
    to the floor of the same hand-off done with bare semaphores (no stream code: one ctypes
-   sem_post, one sem_timedwait or a poll of a counter), and the ratio of the p50s; then the
+   sem_post, one sem_timedwait or a poll of a counter; then the same carrying the frame, one
+   16 KB copy in and one out), and the ratio of the p50s to the bare one; then the
    anticipating reader (``read(anticipate=...)``: asleep except around each expected frame).
    Each reader reports the CPU it used (process time / wall time), and how the latency splits
    at the frame's writetime (stamped inside ``write`` after both copies, just before cnt0 is
@@ -230,10 +231,13 @@ def run_stream(name, frames, rate, seconds, ring, spin, keep_latency, anticipate
     return written, elapsed, json.loads(out.strip().splitlines()[-1])
 
 
-def floor_reader(mm, sem, frames: int, spin: bool, pipe_w: int):
-    """Child side of the floor test: wait on the bare semaphore (or poll the counter)."""
+def floor_reader(mm, sem, frames: int, spin: bool, carry: bool, pipe_w: int):
+    """Child side of the floor test: wait on the bare semaphore (or poll the counter), copying
+    the frame out when ``carry``."""
     reader_priority()
     words = np.ndarray((2,), np.int64, buffer=mm, offset=64)
+    shared = np.ndarray(SHAPE, np.float32, buffer=mm, offset=4096)
+    out = np.empty(SHAPE, np.float32)
     lat = []
     last = 0
     t_end = time.monotonic() + frames / 100 + 30
@@ -243,24 +247,31 @@ def floor_reader(mm, sem, frames: int, spin: bool, pipe_w: int):
                 continue
         elif not sem.wait(1.0):
             break
+        if carry:
+            out[...] = shared
         lat.append(time.clock_gettime_ns(time.CLOCK_REALTIME) - words[0])
         last = words[1]
     os.write(pipe_w, np.array(lat, np.int64).tobytes())
 
 
-def run_floor(frames: int, rate: float, spin: bool):
-    """The same hand-off with a bare ctypes semaphore between two processes: latencies (ns)."""
-    mm = mmap.mmap(-1, 4096)
+def run_floor(frames: int, rate: float, spin: bool, carry: bool = False):
+    """The same hand-off with a bare ctypes semaphore between two processes: latencies (ns).
+
+    ``carry``: the writer copies a 64x64 float32 frame into the shared page before posting and
+    the reader copies it out (the memory traffic of a frame, without any stream code)."""
+    mm = mmap.mmap(-1, 4096 + 4 * SHAPE[0] * SHAPE[1])
     anchor = ctypes.c_char.from_buffer(mm)
     sem = semaphore.InFileSemaphore(ctypes.addressof(anchor))
     sem.initialize(0)
     words = np.ndarray((2,), np.int64, buffer=mm, offset=64)
+    shared = np.ndarray(SHAPE, np.float32, buffer=mm, offset=4096)
+    frame = np.zeros(SHAPE, np.float32)
     pipe_r, pipe_w = os.pipe()
     pid = os.fork()
     if pid == 0:
         os.close(pipe_r)
         try:
-            floor_reader(mm, sem, frames, spin, pipe_w)
+            floor_reader(mm, sem, frames, spin, carry, pipe_w)
         finally:
             os._exit(0)
     os.close(pipe_w)
@@ -269,6 +280,8 @@ def run_floor(frames: int, rate: float, spin: bool):
 
     def step():
         words[0] = time.clock_gettime_ns(time.CLOCK_REALTIME)
+        if carry:
+            shared[...] = frame
         count[0] += 1
         words[1] = count[0]
         sem.post()
@@ -279,7 +292,7 @@ def run_floor(frames: int, rate: float, spin: bool):
         chunks.append(chunk)
     os.close(pipe_r)
     os.waitpid(pid, 0)
-    del words, anchor, sem
+    del words, shared, anchor, sem
     mm.close()
     return np.frombuffer(b"".join(chunks), np.int64)
 
@@ -305,12 +318,16 @@ def latency(args):
         floor = run_floor(args.floor_frames, args.rate, spin > 0)
         print(f"  bare semaphore hand-off, {floor.size} of {args.floor_frames}:  "
               f"{percentiles(floor)}")
+        carried = run_floor(args.floor_frames, args.rate, spin > 0, carry=True)
+        print(f"  the same carrying the frame (one copy in, one out), {carried.size} of "
+              f"{args.floor_frames}:  {percentiles(carried)}")
         written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, spin,
                                      True)
         report_reader(written, got)
-        if floor.size and got["n"]:
-            print(f"  p50 ratio stream / bare: "
-                  f"{np.median(got['lat_ns']) / np.median(floor):.2f}")
+        if floor.size and carried.size and got["n"]:
+            print(f"  p50 ratio stream / bare: {np.median(got['lat_ns']) / np.median(floor):.2f}"
+                  f", stream / bare carrying the frame: "
+                  f"{np.median(got['lat_ns']) / np.median(carried):.2f}")
     print(f"\nlatency, {SHAPE[0]}x{SHAPE[1]} float32 at {args.rate:.0f} Hz, reader anticipating "
           f"(asleep until {args.anticipate * 1e6:g} us before each expected frame) ({load()}):")
     written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, 0.0, True,
