@@ -134,7 +134,7 @@ class Accumulator:
     model : the instrument model.
     basis : (K, N, N) search modes psi_k, rad per unit coefficient (no orthogonality needed).
     planet : (dy, dx) in lambda/D for the FA model's u^2 i_p column; None for the RTFA (Eq. 8).
-    form : "phase" (real, fast; default) or "complex" (the paper's x with its consistency checks).
+    form : "phase" (real, phase only; default) or "complex" (the paper's x, with the log-amplitude).
     quadratic : keep the product unknowns (False: the paper's future-work linear-only trade-off).
     second_order : keep the second-order field term -phi_u^2/2 (phase form).
     weighting : photon-noise weights 1 / max(I_model, 1) (iteratively reweighted at solve time).
@@ -242,7 +242,7 @@ class Accumulator:
         fields, y = self._fields[:t].transpose(2, 0, 1), self._y[:t].T
         if self._normals is None:
             u = self.form.n_unknowns + 1
-            self._normals = np.empty((self.model.n_pixels, u, u), self.form.dtype)
+            self._normals = np.empty((self.model.n_pixels, u, u))
         normal_matrices(self.form, fields[:, self._normal_frames:], y[:, self._normal_frames:], out=self._normals,
                         accumulate=self._normal_frames > 0)
         self._normal_frames = t

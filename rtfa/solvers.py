@@ -1,8 +1,9 @@
 """Solvers of the accumulated regression: PL (per pixel), AL (pixel average) and joint.
 
-All three start from the per-pixel augmented normal matrices ``M_p = [H_p, y_p]^H [H_p, y_p]``
+All three start from the per-pixel augmented normal matrices ``M_p = [H_p, y_p]^T [H_p, y_p]``
 (double-precision ``W^T W`` products over blocks of pixels, the rows formed from the stored
-fields), after scaling every column of H to unit rms over the whole batch (equilibration; the
+fields; real in both forms: the complex form is solved in its real parameterisation, see
+``rtfa.regression``), after scaling every column of H to unit rms over the whole batch (equilibration; the
 joint normal matrix is the sum over pixels of the planet-eliminated M_p).
 
 - PL: each pixel alone, minimum-norm least squares (paper Sec. 2). Computed as the ridge limit
@@ -49,11 +50,10 @@ class EstimateResult:
     condition_number : cond of the equilibrated system solved (joint: exact, of the Schur-reduced
         system; PL/AL: max over pixels of the Cholesky-diagonal estimate, a lower bound).
     residual_rms : rms of y - H x over all rows, photons per pixel per frame (unweighted).
-    consistency : checks that can fail, all relative (None where the form makes them hold by
-        construction): ``conjugate_mismatch`` |x_a* - conj(x_a)| / |x_a|, ``planet_imaginary``
-        |Im u^2| / |u^2|, ``diagonal_imaginary`` max |Im x_kk| / max |x_kk|, and
-        ``product_mismatch`` |x_products - a_k* a_l| / |x_products| (the quadratic block against
-        the linear estimate).
+    consistency : ``product_mismatch`` |x_products - a_k* a_l| / |x_products|, the quadratic
+        block against the linear estimate (relative; None without products). The complex form's
+        x_a* = conj(x_a), real u^2 and real x_kk hold exactly: it is solved in its real
+        parameterisation (``rtfa.regression``).
     underdetermined : True when some solved system had fewer equations than unknowns
         (PL/AL at T < n_unknowns): the estimate is then the minimum-norm one.
     """
@@ -80,33 +80,33 @@ class EstimateResult:
 
 def _row_blocks(form: RegressionForm, fields: np.ndarray, extra: int = 0):
     """(start, stop, block) over blocks of pixels of ``fields`` (P, T, F), any view:
-    ``block`` (n_unknowns + extra, B, T) in double precision, C-contiguous, holds the pixels'
-    rows h in its first n_unknowns planes (the caller fills the rest). B is chosen so that a
+    ``block`` (n_unknowns + extra, B, T) float64, C-contiguous, holds the pixels' real rows h_r
+    (``RegressionForm.real_rows``) in its first n_unknowns planes (the caller fills the rest). B is chosen so that a
     block is about ``ROW_BLOCK_BYTES`` (in cache); the buffers are reused."""
     n_pix, frames, n_fields = fields.shape
     planes = form.n_unknowns + extra
-    per_pixel = planes * frames * np.dtype(form.dtype).itemsize
+    per_pixel = planes * frames * 8
     size = int(np.clip(ROW_BLOCK_BYTES // max(per_pixel, 1), 1, n_pix))
     gathered = np.empty(n_fields * size * frames, np.complex128)
-    work = np.empty(planes * size * frames, form.dtype)
+    work = np.empty(planes * size * frames)
     for start in range(0, n_pix, size):
         stop = min(start + size, n_pix)
         count = (stop - start) * frames
         block = work[: planes * count].reshape(planes, stop - start, frames)
         source = gathered[: n_fields * count].reshape(n_fields, stop - start, frames)
         np.copyto(source, fields[start:stop].transpose(2, 0, 1))
-        form.rows(source, out=block[: form.n_unknowns])
+        form.real_rows(source, out=block[: form.n_unknowns])
         yield start, stop, block
 
 
 def normal_matrices(form: RegressionForm, fields: np.ndarray, y: np.ndarray, root_weights: np.ndarray | None = None,
                     out: np.ndarray | None = None, accumulate: bool = False) -> np.ndarray:
-    """Per-pixel augmented normal matrices M_p = W_p^H W_p, W_p = [H_p, y_p] (rows weighted by
-    ``root_weights`` (P, T) if given), (P, U+1, U+1) in double precision, photons^2.
+    """Per-pixel augmented normal matrices M_p = W_p^T W_p, W_p = [H_p, y_p] (real rows, rows
+    weighted by ``root_weights`` (P, T) if given), (P, U+1, U+1) float64, photons^2.
 
     The rows H_p are formed here from the stored fields (P, T, F) (any view: the accumulator's
     is pixel-last in memory), a block of pixels at a time into one (U+1, B, T) work array (in
-    cache), and multiplied by one batched ``W^H W`` (numpy runs SYRK for a real array times its
+    cache), and multiplied by one batched ``W^T W`` (numpy runs SYRK for an array times its
     own transpose, and releases the GIL: a solve in a background thread does not hold up
     ``add``). They are written into ``out`` if given (a new array otherwise); with
     ``accumulate`` they are ADDED to it (the accumulator's cache of the frames already reduced).
@@ -114,7 +114,7 @@ def normal_matrices(form: RegressionForm, fields: np.ndarray, y: np.ndarray, roo
     n_pix, frames, _ = fields.shape
     u = form.n_unknowns
     if out is None:
-        out = np.empty((n_pix, u + 1, u + 1), form.dtype)
+        out = np.empty((n_pix, u + 1, u + 1))
     if frames == 0:
         if not accumulate:
             out[...] = 0
@@ -123,8 +123,7 @@ def normal_matrices(form: RegressionForm, fields: np.ndarray, y: np.ndarray, roo
         block[u] = y[start:stop]
         if root_weights is not None:
             block *= root_weights[start:stop]
-        left = np.conj(block) if np.iscomplexobj(block) else block
-        product = np.matmul(left.transpose(1, 0, 2), block.transpose(1, 2, 0),
+        product = np.matmul(block.transpose(1, 0, 2), block.transpose(1, 2, 0),
                             out=None if accumulate else out[start:stop])
         if accumulate:
             out[start:stop] += product
@@ -132,11 +131,12 @@ def normal_matrices(form: RegressionForm, fields: np.ndarray, y: np.ndarray, roo
 
 
 def _predicted(form: RegressionForm, fields: np.ndarray, x_pix: np.ndarray) -> np.ndarray:
-    """Re(h . x_p) (P, T), photons: the model intensity minus A, for per-pixel unknowns (P, U)."""
+    """h_r . x_r (P, T), photons: the model intensity minus A, for per-pixel real-parameterisation
+    unknowns (P, U)."""
     n_pix, frames, _ = fields.shape
     out = np.empty((n_pix, frames))
     for start, stop, block in _row_blocks(form, fields):
-        out[start:stop] = np.real(np.einsum("ubt,bu->bt", block, x_pix[start:stop]))
+        out[start:stop] = np.einsum("ubt,bu->bt", block, x_pix[start:stop])
     return out
 
 
@@ -148,13 +148,12 @@ def _ridge_solve(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray):
     n_sys, u, _ = gram.shape
     inverse = 1.0 / scale
     outer = np.outer(inverse, inverse)
-    level = np.real(np.einsum("pii,i->p", gram, inverse * inverse)) / u
+    level = np.einsum("pii,i->p", gram, inverse * inverse) / u
     ridge = RIDGE * np.where(level > 0, level, 1.0)
-    dtype = np.result_type(gram, rhs)
     posv = get_lapack_funcs("posv", (gram,))
-    work = np.empty((u, u), dtype, order="F")
+    work = np.empty((u, u), order="F")
     diagonal = work.reshape(-1, order="F")[:: u + 1]
-    x = np.empty((n_sys, u), dtype)
+    x = np.empty((n_sys, u))
     cond = np.empty(n_sys)
     for p in range(n_sys):
         np.multiply(gram[p], outer, out=work)
@@ -162,7 +161,7 @@ def _ridge_solve(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray):
         factor, x[p], info = posv(work, rhs[p] * inverse, lower=0, overwrite_a=1, overwrite_b=0)
         if info != 0:
             raise np.linalg.LinAlgError(f"normal matrix of system {p} is not positive definite (posv info {info})")
-        diag = np.abs(np.diagonal(factor))
+        diag = np.diagonal(factor)
         cond[p] = diag.max() / diag.min()
     return x * inverse, cond
 
@@ -171,8 +170,8 @@ def _residual_ms(aug_gram: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Sum of squared residuals ||y - H x||^2 per pixel from augmented normal matrices."""
     u = aug_gram.shape[-1] - 1
     g, r, yy = aug_gram[..., :u, :u], aug_gram[..., :u, u], aug_gram[..., u, u]
-    quad = np.real(np.sum(np.conj(x) * (g @ x[..., None])[..., 0], axis=-1))
-    return np.maximum(np.real(yy) - 2 * np.real(np.sum(np.conj(x) * r, axis=-1)) + quad, 0.0)
+    quad = np.sum(x * (g @ x[..., None])[..., 0], axis=-1)
+    return np.maximum(yy - 2 * np.sum(x * r, axis=-1) + quad, 0.0)
 
 
 def _solve_joint(normals: np.ndarray, planet: bool, scale: np.ndarray):
@@ -190,8 +189,8 @@ def _solve_joint(normals: np.ndarray, planet: bool, scale: np.ndarray):
         normal = normals.sum(axis=0)
     else:
         column = normals[:, 1:, 0]  # (P, Uc + 1): <w_j, p> for the common columns and y
-        pp = np.real(normals[:, 0, 0])
-        proj = np.conj(column) / np.where(pp > 0, pp, np.inf)[:, None]  # <p, w_j> / <p, p>
+        pp = normals[:, 0, 0]
+        proj = column / np.where(pp > 0, pp, np.inf)[:, None]  # <p, w_j> / <p, p>
         # sum_p (M_p - <w, p><p, w> / <p, p>) on the common block: one (Uc+1, P) @ (P, Uc+1) GEMM.
         normal = normals[:, 1:, 1:].sum(axis=0) - column.T @ proj
     gram, rhs = normal[:-1, :-1], normal[:-1, -1]
@@ -199,7 +198,7 @@ def _solve_joint(normals: np.ndarray, planet: bool, scale: np.ndarray):
     eig = np.linalg.eigvalsh(gram * np.outer(inverse, inverse))
     x_common = _ridge_solve(gram[None], rhs[None], common)[0][0]
     cond = float(np.sqrt(max(eig[-1], 0.0) / eig[0])) if eig[0] > 0 else float("inf")
-    x = np.zeros((n_pix, size - 1), dtype=np.result_type(normal.dtype, x_common.dtype))
+    x = np.zeros((n_pix, size - 1))
     if not planet:
         x[:] = x_common
     else:
@@ -211,24 +210,13 @@ def _solve_joint(normals: np.ndarray, planet: bool, scale: np.ndarray):
 
 def _consistency(form: RegressionForm, x: np.ndarray) -> dict:
     """Relative consistency checks of one solved x (see EstimateResult.consistency)."""
+    if not form.quadratic:
+        return {"product_mismatch": None}
     a = x[form.linear_columns]
-    norm_a = max(np.linalg.norm(a), np.finfo(float).tiny)
-    out = {"conjugate_mismatch": None, "planet_imaginary": None, "diagonal_imaginary": None,
-           "product_mismatch": None}
-    if form.form == "complex":
-        out["conjugate_mismatch"] = float(np.linalg.norm(x[form.conjugate_columns] - np.conj(a)) / norm_a)
-        if form.planet:
-            u2 = x[form.planet_column]
-            out["planet_imaginary"] = float(abs(u2.imag) / max(abs(u2), np.finfo(float).tiny))
-    if form.quadratic:
-        prod = x[form.product_columns]
-        k, l = form.products[:, 0], form.products[:, 1]
-        expected = np.conj(a[k]) * a[l]
-        out["product_mismatch"] = float(np.linalg.norm(prod - expected) / max(np.linalg.norm(prod), np.finfo(float).tiny))
-        if form.form == "complex":
-            diag = prod[k == l]
-            out["diagonal_imaginary"] = float(np.max(np.abs(diag.imag)) / max(np.max(np.abs(diag)), np.finfo(float).tiny))
-    return out
+    prod = x[form.product_columns]
+    expected = np.conj(a[form.products[:, 0]]) * a[form.products[:, 1]]
+    mismatch = np.linalg.norm(prod - expected) / max(np.linalg.norm(prod), np.finfo(float).tiny)
+    return {"product_mismatch": float(mismatch)}
 
 
 def solve_fields(form: RegressionForm, fields: np.ndarray, y: np.ndarray, model_intensity: np.ndarray,
@@ -240,7 +228,8 @@ def solve_fields(form: RegressionForm, fields: np.ndarray, y: np.ndarray, model_
     reweighted pass is always rebuilt from the fields (its weights depend on the first solve).
 
     Returns (x, x_per_pixel, cond, residual_rms, underdetermined): x the reported (U,) unknowns
-    in physical units, x_per_pixel (P, U).
+    in physical units, x_per_pixel (P, U), both in the paper's layout (complex for the complex
+    form, solved in its real parameterisation and mapped back by ``RegressionForm.from_real``).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -249,9 +238,11 @@ def solve_fields(form: RegressionForm, fields: np.ndarray, y: np.ndarray, model_
     if normals is None:
         normals = normal_matrices(form, fields, y)
     # Equilibration: every column of H to unit rms over the batch, sum_p diag(G_p) = sum |h|^2.
-    power = np.real(np.einsum("pii->i", normals[:, :n_unk, :n_unk]))
+    power = np.einsum("pii->i", normals[:, :n_unk, :n_unk])
+    first, second = form.real_pairs.T  # a complex pair's two real columns share their scale
+    power[first] = power[second] = 0.5 * (power[first] + power[second])
     scale = np.sqrt(power / (n_pix * frames))
-    scale = np.where(scale > 0, scale, 1.0).astype(np.float64)
+    scale = np.where(scale > 0, scale, 1.0)
 
     def run(aug):
         if method == "joint":
@@ -266,12 +257,13 @@ def solve_fields(form: RegressionForm, fields: np.ndarray, y: np.ndarray, model_
         x_pix, cond, _ = run(normal_matrices(form, fields, y, np.sqrt(1.0 / np.maximum(predicted, 1.0))))
         ssr = np.sum((y - _predicted(form, fields, x_pix)) ** 2)
     residual = float(np.sqrt(ssr / (n_pix * frames)))
+    x_pix = form.from_real(x_pix)
     if method == "PL":
         x = x_pix[n_pix // 2 if pixel is None else pixel]
     else:
         x = x_pix.mean(axis=0)
     if form.planet:
-        info = np.real(normals[:, form.planet_column, form.planet_column])  # sum_t |i_p|^2 per pixel
+        info = normals[:, form.planet_column, form.planet_column]  # sum_t |i_p|^2 per pixel
         x = x.copy()
         x[form.planet_column] = np.sum(info * x_pix[:, form.planet_column]) / np.sum(info)
     underdetermined = method != "joint" and frames < n_unk

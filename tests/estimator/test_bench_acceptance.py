@@ -73,7 +73,6 @@ def test_control_case_recovers_coefficients(control, method):
     res = rtfa.estimate(control["model"], control["basis"], control["measured"], control["images"], method=method,
                         planet=control["planet"].offset, form="complex")
     assert relative_error(res.coefficients, control["truth"]) < 0.02
-    assert res.consistency["conjugate_mismatch"] < 1e-6 and res.consistency["planet_imaginary"] < 1e-3
     # Phase-only NCPA: no log-amplitude beyond the model's truncation error.
     assert np.linalg.norm(res.complex_coefficients.imag) < 0.05 * np.linalg.norm(control["truth"])
 

@@ -5,7 +5,7 @@ import pytest
 
 import rtfa
 from rtfa.regression import RegressionForm
-from rtfa.solvers import _consistency, _ridge_solve
+from rtfa.solvers import _consistency, _ridge_solve, solve_fields
 
 from conftest import TRUE_A, relative_error
 
@@ -58,26 +58,21 @@ def test_complex_form_is_the_papers_system_and_self_consistent(model, basis, run
     res = acc.solve("AL")
     assert res.form == "complex" and res.complex_coefficients.dtype == np.complex128
     assert relative_error(res.coefficients, TRUE_A) < 0.05
-    c = res.consistency
-    assert c["conjugate_mismatch"] < 1e-3 and c["diagonal_imaginary"] < 1e-3
-    assert c["product_mismatch"] < 0.5
+    assert res.consistency["product_mismatch"] < 0.5
+    x = res.unknowns  # solved in the real parameterisation: the paper's symmetries hold exactly
+    assert np.array_equal(x[acc.form.conjugate_columns], np.conj(x[acc.form.linear_columns]))
     # A phase-only NCPA: the log-amplitude part is small compared with the phase.
     assert np.linalg.norm(res.complex_coefficients.imag) < 0.2 * np.linalg.norm(TRUE_A)
 
 
-def test_consistency_checks_can_fail():
+def test_consistency_check_can_fail():
     form = RegressionForm(2, "complex", planet=True)
     a = np.array([0.1 + 0.01j, -0.05])
     good = np.concatenate([[1e-6], a, np.conj(a), [np.conj(a[k]) * a[l] for k, l in form.products]])
-    checks = _consistency(form, good)
-    assert max(checks.values()) < 1e-12
+    assert _consistency(form, good)["product_mismatch"] < 1e-12
     bad = good.copy()
-    bad[form.conjugate_columns] *= -1
-    bad[form.planet_column] = 1e-6 + 1e-6j
     bad[form.product_columns[0]] += 0.05j
-    checks = _consistency(form, bad)
-    assert checks["conjugate_mismatch"] > 1 and checks["planet_imaginary"] > 0.5
-    assert checks["diagonal_imaginary"] > 0.5 and checks["product_mismatch"] > 0.1
+    assert _consistency(form, bad)["product_mismatch"] > 0.1
 
 
 @pytest.mark.parametrize("form_name, planet, second_order", [("phase", True, True), ("phase", False, False),
@@ -110,6 +105,52 @@ def test_rows_are_the_papers_h_of_the_fields(form_name, planet, second_order):
         if second_order:
             expected -= (2 - (kk == ll)) * np.real(np.conj(e0) * fields[1 + k + planet + n])
         np.testing.assert_allclose(rows[column], expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("planet, quadratic", [(True, True), (False, True), (True, False)])
+def test_real_rows_give_the_complex_rows_intensity_on_conjugate_symmetric_unknowns(planet, quadratic):
+    """h_r . x_r = h . x for every real x_r and x = from_real(x_r), which is conjugate-symmetric
+    (x_a* = conj(x_a), x_lk = conj(x_kl), u^2 and x_kk real)."""
+    k = 3
+    form = RegressionForm(k, "complex", planet=planet, quadratic=quadratic)
+    rng = np.random.default_rng(5)
+    fields = rng.standard_normal((1 + k + planet, 6, 4)) + 1j * rng.standard_normal((1 + k + planet, 6, 4))
+    x_real = rng.standard_normal(form.n_unknowns)
+    x = form.from_real(x_real)
+    assert np.array_equal(x[form.conjugate_columns], np.conj(x[form.linear_columns]))
+    if planet:
+        assert x[form.planet_column].imag == 0
+    if quadratic:
+        products = x[form.product_columns].reshape(k, k)
+        assert np.array_equal(products, products.conj().T)
+    intensity = np.tensordot(x, form.rows(fields), axes=1)
+    np.testing.assert_allclose(intensity.imag, 0, atol=1e-12)
+    np.testing.assert_allclose(np.tensordot(x_real, form.real_rows(fields), axes=1), intensity.real, atol=1e-12)
+
+
+@pytest.mark.parametrize("frames", [40, 12], ids=["overdetermined", "underdetermined"])
+def test_complex_least_squares_is_conjugate_symmetric_and_is_what_the_real_solve_returns(frames):
+    """frazin-model.md: with real y, complex least squares returns x_a* = conj(x_a), real u^2 and
+    real diagonal products. Checked with numpy's complex lstsq on the paper's complex rows (the
+    minimum-norm one on equilibrated columns when underdetermined), against the solver's PL
+    solution of the same pixels, solved in the real parameterisation."""
+    k, n_pix = 3, 5
+    form = RegressionForm(k, "complex", planet=True)
+    rng = np.random.default_rng(11)
+    fields = rng.standard_normal((n_pix, frames, 2 + k)) + 1j * rng.standard_normal((n_pix, frames, 2 + k))
+    y = rng.standard_normal((n_pix, frames))
+    rows = np.moveaxis(form.rows(np.moveaxis(fields, -1, 0)), 0, -1)  # (P, T, U) complex
+    scale = np.sqrt(np.mean(np.abs(rows) ** 2, axis=(0, 1)))  # the solver's equilibration
+    reference = np.array([np.linalg.lstsq(h / scale, target.astype(complex), rcond=None)[0] / scale
+                          for h, target in zip(rows, y)])
+    np.testing.assert_allclose(reference[:, form.conjugate_columns], np.conj(reference[:, form.linear_columns]),
+                               atol=1e-9 * np.abs(reference).max())
+    np.testing.assert_allclose(reference[:, form.planet_column].imag, 0, atol=1e-9 * np.abs(reference).max())
+    diagonal = form.product_columns[form.products[:, 0] == form.products[:, 1]]
+    np.testing.assert_allclose(reference[:, diagonal].imag, 0, atol=1e-9 * np.abs(reference).max())
+    _, x_pix, _, _, under = solve_fields(form, fields, y, np.zeros_like(y), "PL")
+    assert under == (frames < form.n_unknowns)
+    np.testing.assert_allclose(x_pix, reference, rtol=0, atol=1e-5 * np.abs(reference).max())
 
 
 def test_log_amplitude_sign(bench, basis, model):
