@@ -128,6 +128,18 @@ class Integrator:
         """A copy of the current command (None before the first update)."""
         return None if self._command is None else self._command.copy()
 
+    def seed(self, command) -> np.ndarray:
+        """Start from ``command`` (e.g. restored after a restart; OPD in metres, or actuator
+        commands with a projection), clipped to ``stroke_limit``; returns the command held.
+        ValueError when it holds non-finite values (the command is then left unchanged)."""
+        command = np.array(command, dtype=np.float64)
+        if not np.all(np.isfinite(command)):
+            raise ValueError("seed command holds non-finite values")
+        if self.stroke_limit is not None:
+            np.clip(command, -self.stroke_limit, self.stroke_limit, out=command)
+        self._command = command
+        return command.copy()
+
     def batch_ready(self, accumulator) -> bool:
         """True once ``accumulator`` holds T_c = batch_frames frames."""
         return accumulator.frames >= self.batch_frames

@@ -28,8 +28,8 @@ saturation, or when an estimate diverges (estimate rms or residual growth over l
 from __future__ import annotations
 
 import math
-import os
 import time
+import zipfile
 from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 
@@ -38,9 +38,9 @@ import numpy as np
 import rtfa
 from rtfa.optics import PupilGrid, fourier_mode, zernike_basis
 from simulators.camera import bench_pupil, star_photons_per_frame
-from streams import Stream
+from streams import Stream, StreamFormatError
 
-from .base import (LAUNCH_CPUS, Disconnected, Service, State, background_priority,
+from .base import (LAUNCH_CPUS, Disconnected, Service, State, background_priority, follow,
                    normal_priority, state_dir_of)
 from .config import PROGRESS_KEYWORD, AlgorithmConfig, channel_name, cpu_list
 from .control import Setting
@@ -51,6 +51,7 @@ from .state import load_state, save_state, state_path
 LATENCY_BIN_US = 10
 LATENCY_BINS = 10_000          # 10 us bins up to 100 ms
 READ_WAIT_S = 0.2
+DM_CHECK_S = 1.0               # how often the combined DM stream is checked for a re-creation
 TIMING_WINDOW_S = 1.0          # the timing topic's percentiles cover the last second
 LIVE_SETTINGS = {"gain": "gain", "leak": "leak", "tc": "batch_frames", "method": "method",
                  "model": "model"}   # control key -> [algorithm] field
@@ -125,6 +126,7 @@ class Worker(Service):
         self.basis = search_basis(config)
         self.settings = {"gain": a.gain, "leak": a.leak, "tc": a.batch_frames, "method": a.method,
                          "model": a.model}
+        self._configured = dict(self.settings)   # the deployment's values (file < --set)
         self.settable = {key: Setting.from_config(AlgorithmConfig, field)
                          for key, field in LIVE_SETTINGS.items()}
         self.command_shape = dm_command_shape(config)
@@ -149,6 +151,8 @@ class Worker(Service):
         self._solve: Future | None = None
         self._save: Future | None = None
         self._await_channel_cnt = 0     # channel cnt0 of our last write, until the DM shows it
+        self._combined_at_write = None  # combined cnt0 just before that write
+        self._next_dm_check = 0.0
         self._await_dm_cnt = 0          # combined-DM cnt0 holding it, until the camera uses it
         self._settle_left = 0
         self._batch_dm = None           # camera DMCNT at the batch start
@@ -164,6 +168,7 @@ class Worker(Service):
         self._wfs_cnt = 0
         self._pending_cam = None
         self._last_input = time.monotonic()
+        self._wfs_silent_since = None   # first WFS timeout while camera frames kept coming
         self.latency = LatencyHistogram()
         self.accumulate_time = LatencyHistogram()
         self._timing, self._timing_at = {}, -math.inf
@@ -287,10 +292,14 @@ class Worker(Service):
         try:
             _, info = self.cam_reader.read(timeout=READ_WAIT_S, out=self._cam)
         except TimeoutError:
+            # a WFS stream re-created since we opened it (stale files at a start): follow it, or
+            # its new writer waits for a reader that never comes, and so does the camera
+            self.wfs_reader.relink_if_recreated()
             self._log_waiting(f"no frame on {s.camera}")
             return False
         self._pending_cam = info
         self._last_input = time.monotonic()
+        self._wfs_silent_since = None
         self._waiting_note = None
         return True
 
@@ -385,7 +394,14 @@ class Worker(Service):
                 _, winfo = self.wfs_reader.read(timeout=READ_WAIT_S, out=self._wfs)
             except TimeoutError:
                 self._wfs_cnt = 0
+                now = time.monotonic()
+                if self._wfs_silent_since is None:
+                    self._wfs_silent_since = now
+                elif now - self._wfs_silent_since > self.config.worker.input_timeout_s:
+                    raise Disconnected(f"no WFS frame for {now - self._wfs_silent_since:.1f} s "
+                                       "while camera frames come") from None
                 return False
+            self._wfs_silent_since = None
             self.counters["dropped"] += winfo.lost
             self._wfs_cnt = winfo.cnt0
         if self._wfs_cnt - n > self.config.worker.pair_window:
@@ -396,6 +412,7 @@ class Worker(Service):
         return True
 
     def _check_trip(self) -> None:
+        self._follow_combined()
         try:
             trips = self.combined.keywords["TRIPCNT"]
         except KeyError:
@@ -403,6 +420,27 @@ class Worker(Service):
         if self._trips_seen is not None and trips != self._trips_seen:
             self.open_loop(f"the dm-sink reports sustained saturation (TRIPCNT {trips})")
         self._trips_seen = trips
+
+    def _follow_combined(self) -> None:
+        """Every ``DM_CHECK_S``, follow a combined DM stream that its combiner re-created (a
+        restart): the loop opens (the DM may have been reset), trips count from the new stream
+        and a pending wait for the DM is dropped."""
+        now = time.monotonic()
+        if now < self._next_dm_check:
+            return
+        self._next_dm_check = now + DM_CHECK_S
+        try:
+            new = follow(self.combined)
+        except (FileNotFoundError, StreamFormatError):
+            return                  # down, or being re-created: looked at again next time
+        if new is self.combined:
+            return
+        self.combined = new
+        self._trips_seen = None
+        self._await_channel_cnt = self._await_dm_cnt = 0
+        self._combined_at_write = None
+        self.open_loop(f"{new.name} was re-created (the DM combiner restarted)")
+        self._start_batch()
 
     def _camera_dm(self):
         """(DMCNT, DMFRAME) stamped by the camera, read consistently; None without them."""
@@ -453,11 +491,7 @@ class Worker(Service):
     def _dm_settled(self, n: int) -> bool:
         """True once the camera's frame ``n`` was made with our last command."""
         if self._await_channel_cnt:
-            try:
-                used = self.combined.keywords[f"C{self.config.worker.channel:02d}"]
-            except KeyError:
-                used = 0
-            if used < self._await_channel_cnt:
+            if not self._combined_holds_our_write():
                 return False
             self._await_channel_cnt = 0
             self._await_dm_cnt = self.combined.cnt0
@@ -473,6 +507,20 @@ class Worker(Service):
             self._await_dm_cnt = 0
             self._start_batch()
         return True
+
+    def _combined_holds_our_write(self) -> bool:
+        """True once the combined DM was made with our last channel write: its keyword C<nn>
+        (the channel cnt0 a combination used) has reached it, or, for a combiner that writes no
+        such keyword (CACAO DMcomb, MagAO-X dmcomb), the combined stream was written since."""
+        try:
+            return self.combined.keywords[f"C{self.config.worker.channel:02d}"] >= \
+                self._await_channel_cnt
+        except KeyError:
+            pass
+        if self._combined_at_write is None:     # written before the combined stream was open
+            self._combined_at_write = self.combined.cnt0
+            return False
+        return self.combined.cnt0 > self._combined_at_write
 
     def _poll_solve(self) -> None:
         if self._solve is None or not self._solve.done():
@@ -538,13 +586,14 @@ class Worker(Service):
     def _write_channel(self, frame: np.ndarray) -> None:
         """Write our channel (following a re-created one); then wait for the DM to show it."""
         try:
-            if os.stat(self.channel.path).st_ino != self.channel.inode:
-                self.channel.close()
-                self.channel = Stream.open(channel_name(self.config, self.config.worker.channel))
+            channel = follow(self.channel)
+            if channel is not self.channel:
+                self.channel = channel
                 self._check_channel()
         except FileNotFoundError:
             self.log.error(f"{self.channel.path} is gone; command not written")
             return
+        self._combined_at_write = None if self.combined is None else self.combined.cnt0
         self._await_channel_cnt = self.channel.write(frame)
 
     # ------------------------------------------------------------------ state
@@ -554,29 +603,60 @@ class Worker(Service):
                   "coefficients": np.asarray(self.last_coefficients)}
         if command is not None:
             arrays["command"] = command
-        save_state(self.state_file, arrays, {"loop": self.settings,
+        save_state(self.state_file, arrays, {"loop": self.settings, "configured": self._configured,
                                              "updates": self.integrator.updates})
 
     def _restore(self) -> None:
-        saved = load_state(self.state_file)
+        """Restore the saved integrator command, estimate and live settings.
+
+        A live setting changed at run time (``rtfa ctl set``) comes back only while the
+        deployment still sets the value it was changed from: an edited file or a ``--set`` wins
+        (defaults < file < command line). A saved command of another shape or with non-finite
+        values is dropped with a warning; a kept one is clipped to ``dm.stroke_limit``. An
+        unreadable state file is a warning: the worker starts afresh."""
+        try:
+            saved = load_state(self.state_file)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            self.log.warning(f"state file {self.state_file} unreadable, not restored: {exc}")
+            return
         if saved is None:
             return
-        arrays, settings = saved
-        for key, value in settings.get("loop", {}).items():
-            if key in self.settable:
+        arrays, meta = saved
+        configured = meta.get("configured", {})
+        for key, value in meta.get("loop", {}).items():
+            if key not in self.settable or value == self.settings[key]:
+                continue
+            if configured.get(key) != self._configured[key]:
+                self.log.notice(f"saved setting {key} = {value!r} not restored: the deployment "
+                                f"sets {self.settings[key]!r}")
+                continue
+            try:
                 self.settings[key] = self.settable[key].parse(key, value)
+            except ValueError as exc:
+                self.log.warning(f"saved setting not restored: {exc}")
         self.integrator.gain = self.settings["gain"]
         self.integrator.leak = self.settings["leak"]
         self.integrator.batch_frames = self.settings["tc"]
         self.accumulator = self._new_accumulator()
-        if "command" in arrays:
-            self.integrator._command = arrays["command"].astype(np.float64)   # seed Eq. 9
-        if arrays["estimate"].shape == self.last_estimate.shape:
+        command = arrays.get("command")
+        expected = (self.command_shape if self.projection is None
+                    else (self.projection.n_actuators,))
+        if command is not None and command.shape != expected:
+            self.log.warning(f"saved DM command of shape {command.shape} not restored: this DM "
+                             f"takes {expected}")
+            command = None
+        if command is not None:
+            try:
+                self.integrator.seed(command)
+            except ValueError as exc:
+                self.log.warning(f"saved DM command not restored: {exc}")
+                command = None
+        if arrays.get("estimate", np.empty(0)).shape == self.last_estimate.shape:
             self.last_estimate = arrays["estimate"]
             self.last_coefficients = arrays["coefficients"]
         self.restored = True
         self.log.notice(f"restored state from {self.state_file}: settings {self.settings}, "
-                        f"command {'present' if 'command' in arrays else 'absent'}")
+                        f"command {'present' if command is not None else 'absent'}")
 
     def status(self) -> dict:
         return {**self.counters, "loop_state": self.loop_state,
@@ -634,11 +714,12 @@ class Worker(Service):
         if self._solver is not None:
             self._solver.close()
         if self.channel is not None:
-            self.save_state()
-            self.log.notice(f"state saved to {self.state_file}")
-            if self.config.worker.exit_policy == "zero":
+            if self.config.worker.exit_policy == "zero":   # the saved command is the DM's: zero
+                self.integrator.reset()
                 self.channel.write(np.zeros(self.command_shape, np.float32))
                 self.log.notice(f"exit policy zero: {self.channel.name} zeroed")
+            self.save_state()
+            self.log.notice(f"state saved to {self.state_file}")
         for r in (self.cam_reader, self.wfs_reader):
             if r is not None:
                 r.close()

@@ -860,7 +860,7 @@ class Reader:
                 if self._sem.wait(sleep):
                     info = self._try_read(out)
                 else:
-                    self._relink_if_recreated()
+                    self.relink_if_recreated()
             if info is not None:
                 return info
         return self._wait_and_read(out, max(deadline - time.monotonic(), 0.0), window)
@@ -879,11 +879,11 @@ class Reader:
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                if not self._relink_if_recreated():
+                if not self.relink_if_recreated():
                     raise TimeoutError(f"stream '{self.name}' ({self._path}): no new frame "
                                        f"within {timeout:.3f} s{self._missing_note()}")
             elif not self._sem.wait(min(remaining, RELINK_POLL_S)):
-                self._relink_if_recreated()
+                self.relink_if_recreated()
             info = self._try_read(out)
             if info is not None:
                 return info
@@ -933,8 +933,10 @@ class Reader:
             return "; the stream file is gone (writer stopped?)"
         return ""
 
-    def _relink_if_recreated(self) -> bool:
-        """Follow a re-created stream (new inode); True when relinked."""
+    def relink_if_recreated(self) -> bool:
+        """Follow a re-created stream (new inode) now; True when relinked. ``read`` does this on
+        its own at each timeout; a process that holds a reader it is not reading from (waiting
+        on another input) calls it to release a stale file."""
         try:
             inode = os.stat(self._path).st_ino
         except FileNotFoundError:

@@ -3,18 +3,21 @@
 Every part is the real one (sim-wfs, sim-camera, dm-sink, worker classes on real streams in a
 private MILK_SHM_DIR); stepping them in turn makes each frame's path deterministic and fast.
 """
+import os
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
+import services.worker
 from services.base import Disconnected, State
-from services.config import bench_config, load
+from services.config import bench_config, channel_name, load
 from services.dm_sink import DMSink
 from services.report import TruthNCPA
 from services.sim_camera import SimCamera
 from services.sim_wfs import SimWFS
+from services.state import load_state, save_state
 from services.worker import Worker
 from simulators.camera import ScienceCamera
 from simulators.dm import DeformableMirror
@@ -43,10 +46,31 @@ class HardwareCamera:
             s.close()
 
 
+class KeywordlessCombiner:
+    """A combiner like CACAO's DMcomb or MagAO-X's dmcomb: sums the 12 channels into the combined
+    stream whenever one changes, and writes no keywords (no C<nn>, no TRIPCNT)."""
+
+    def __init__(self, config):
+        self.channels = [Stream.open(channel_name(config, i)) for i in range(12)]
+        self.out = Stream.create(config.streams.dm, self.channels[0].shape, "float32")
+        self.counts = None
+
+    def step(self):
+        counts = [c.cnt0 for c in self.channels]
+        if counts != self.counts:
+            self.counts = counts
+            self.out.write(sum(c.latest()[0] for c in self.channels))
+
+    def shutdown(self):
+        for s in (*self.channels, self.out):
+            s.close()
+
+
 class InProcessBench:
     """dm-sink, sim-wfs (free-running), sim-camera and the worker, one frame at a time."""
 
-    def __init__(self, tmp_path, monkeypatch, fast, *overrides, hardware_camera=False):
+    def __init__(self, tmp_path, monkeypatch, fast, *overrides, hardware_camera=False,
+                 keywordless_combiner=False):
         monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
         (tmp_path / "run").mkdir()              # (made by the PID lock in a service process)
         self.config = load(overrides=[f'run.run_dir="{tmp_path / "run"}"',
@@ -55,7 +79,10 @@ class InProcessBench:
                                       "worker.close_loop_at_frame=-1",
                                       *overrides])
         self.sink = DMSink(self.config)
-        assert self.sink.connect()
+        assert self.sink.connect()                # makes the channels
+        if keywordless_combiner:
+            self.sink.shutdown()
+            self.sink = KeywordlessCombiner(self.config)
         self.wfs = SimWFS(self.config)
         assert self.wfs.connect()
         if hardware_camera:
@@ -111,6 +138,67 @@ def bench_factory(tmp_path, monkeypatch, fast):
     yield make
     for b in made:
         b.close()
+
+
+@pytest.fixture
+def make_worker(tmp_path, monkeypatch):
+    """make_worker(*overrides): a worker of the default config (not connected), its state in
+    tmp_path/state; shut down after the test."""
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    made = []
+
+    def make(*overrides) -> Worker:
+        made.append(Worker(load(overrides=[f'run.state_dir="{tmp_path / "state"}"', *overrides])))
+        return made[-1]
+
+    yield make
+    for worker in made:
+        worker.shutdown()
+
+
+def test_a_restored_command_is_clipped_to_the_stroke_limit(make_worker):
+    worker = make_worker()
+    big = np.full(worker.command_shape, 4e-7)
+    save_state(worker.state_file, {"command": big, "estimate": worker.last_estimate,
+                                   "coefficients": worker.last_coefficients}, {"loop": worker.settings})
+    restored = make_worker("dm.stroke_limit=5e-8")
+    assert restored.restored and np.abs(restored.integrator.command).max() == 5e-8
+
+
+@pytest.mark.parametrize("bad", ["nan", "shape", "corrupt"])
+def test_a_bad_state_file_is_a_warning_never_a_failed_start(make_worker, capsys, bad):
+    worker = make_worker()
+    command = np.zeros(worker.command_shape)
+    if bad == "nan":
+        command[3, 3] = np.nan
+    elif bad == "shape":
+        command = np.zeros((32, 32))
+    save_state(worker.state_file, {"command": command, "estimate": worker.last_estimate,
+                                   "coefficients": worker.last_coefficients}, {"loop": worker.settings})
+    if bad == "corrupt":
+        with open(worker.state_file, "r+b") as f:
+            f.write(b"not a zip file")
+    restored = make_worker()
+    assert restored.integrator.command is None
+    assert {"nan": "non-finite", "shape": "shape (32, 32)",
+            "corrupt": "unreadable"}[bad] in capsys.readouterr().err
+    restored.save_state()                        # what a shutdown saves is good again
+    assert "command" not in load_state(restored.state_file)[0]
+
+
+def test_restored_live_settings_never_override_the_deployment(make_worker):
+    """A gain set at run time comes back after a restart while the config still says what it
+    said; a --set (or an edited file) wins."""
+    worker = make_worker("algorithm.gain=0.5")
+    worker.control_set("gain", 0.8)
+    worker.control_set("method", "joint")
+    worker.save_state()
+    again = make_worker("algorithm.gain=0.5")
+    assert again.settings["gain"] == 0.8 and again.integrator.gain == 0.8
+    assert again.settings["method"] == "joint"
+    overridden = make_worker("algorithm.gain=0.3")
+    assert overridden.settings["gain"] == 0.3 and overridden.integrator.gain == 0.3
+    assert overridden.settings["method"] == "joint"   # not given anew: the live value stays
 
 
 def _write(stream, value, n):
@@ -197,6 +285,29 @@ def test_input_of_the_wrong_shape_is_refused_naming_it(tmp_path, monkeypatch, fa
         sink.shutdown()
 
 
+def test_a_wfs_stream_recreated_while_the_camera_is_awaited_is_followed(tmp_path, monkeypatch,
+                                                                        fast):
+    """Stale streams at a start: the worker opened the old WFS file before sim-wfs re-created
+    it. Its WFS reader must follow (sim-wfs waits for a reader of its new file, the camera for
+    the WFS), or nothing ever starts."""
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    config = load(overrides=[f'run.run_dir="{tmp_path}"', f'run.state_dir="{tmp_path}"', *fast])
+    sink = DMSink(config)
+    sink.connect()
+    for name in ("rtfa_wfs", "rtfa_camera"):
+        Stream.create(name, (64, 64), "float32")           # left over from an earlier run
+    worker = Worker(config)
+    try:
+        assert not worker.connect()                          # no camera frame yet
+        fresh = Stream.create("rtfa_wfs", (64, 64), "float32")
+        assert not worker.connect()
+        assert worker.wfs_reader.stream.inode == fresh.inode
+        assert os.getpid() in fresh.reader_pids()            # what sim-wfs waits for
+    finally:
+        worker.shutdown()
+        sink.shutdown()
+
+
 def test_closed_loop_reduces_the_bench_ncpa(bench_factory):
     bench = bench_factory()
     initial = bench.residual_variance()
@@ -266,6 +377,61 @@ def test_a_camera_without_dm_keywords_skips_settle_frames(bench_factory):
         # one frame for dm00disp to show the command (C04), then settle_frames skipped
         assert waited == 6 and worker.counters["discarded"] - discarded == 5
     assert bench.residual_variance() < initial / 30
+
+
+def test_a_combiner_without_channel_keywords_keeps_the_loop_updating(bench_factory):
+    """CACAO's DMcomb writes no C<nn>: the worker takes the combined stream's next write as the
+    one holding its command, then skips settle_frames (it used to wait for ever)."""
+    bench = bench_factory("worker.settle_frames=5", hardware_camera=True, keywordless_combiner=True)
+    worker = bench.worker
+    initial = bench.residual_variance()
+    worker.control_loop("close")
+    for update in range(1, 4):
+        bench.until(lambda: worker.counters["updates"] >= update)
+        discarded, waited = worker.counters["discarded"], 0
+        while worker.accumulator.frames == 0:
+            bench.frame()
+            waited += 1
+        assert waited == 6 and worker.counters["discarded"] - discarded == 5
+    assert worker.loop_closed
+    assert bench.residual_variance() < initial / 30
+
+
+def test_a_restarted_combiner_is_followed_the_loop_opens_and_its_trips_count(bench_factory,
+                                                                             monkeypatch, capsys):
+    monkeypatch.setattr(services.worker, "DM_CHECK_S", 0.0)
+    bench = bench_factory("dm_sink.saturation_frames=3", "dm_sink.saturation_fraction=0.5")
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.until(lambda: worker.counters["updates"] >= 1)
+    bench.sink.shutdown()                        # the dm-sink restarts: a new dm00disp file
+    bench.sink = DMSink(bench.config)
+    assert bench.sink.connect()
+    bench.run(2)
+    assert not worker.loop_closed and worker.combined.inode == Stream.open("dm00disp").inode
+    assert "loop OPENED: dm00disp was re-created" in capsys.readouterr().err
+    worker.control_loop("close")
+    other = Stream.open("dm00disp05")
+    for _ in range(3):                           # saturation on the NEW combined stream
+        other.write(np.full(other.shape, 10 * bench.config.dm.stroke_limit, np.float32))
+        bench.frame()
+    bench.run(2)
+    assert bench.sink.trips == 1 and not worker.loop_closed
+    assert "sustained saturation" in capsys.readouterr().err
+
+
+def test_a_silent_wfs_opens_the_loop_while_the_camera_goes_on(bench_factory, capsys):
+    bench = bench_factory("worker.input_timeout_s=0.3", hardware_camera=True)
+    worker = bench.worker
+    worker.control_loop("close")
+    bench.run(3)
+    truth = Stream.open(bench.config.streams.truth)
+    with pytest.raises(Disconnected, match="no WFS frame"):
+        for n in range(10):                      # the camera goes on, the WFS writes nothing
+            truth.write(np.zeros(truth.shape, truth.dtype), cnt0=truth.cnt0 + 1)
+            bench.camera.step()
+            worker.step()
+    assert n >= 1                                # one 0.2 s wait is not yet a loss
 
 
 @pytest.mark.parametrize("solver", ["process", "thread"])
@@ -380,8 +546,12 @@ def test_dm_channel_exit_policy(bench_factory, policy):
     assert np.abs(command).max() > 0
     worker.shutdown()
     after = Stream.open("dm00disp04").latest()[0]
+    restarted = Worker(bench.config)             # what a restart would re-apply
     if policy == "hold":
         np.testing.assert_array_equal(after, command)
+        np.testing.assert_allclose(restarted.integrator.command, command, rtol=1e-6)
     else:
         assert np.all(after == 0)
+        assert np.all(restarted.integrator.command == 0)   # a zeroed DM stays zeroed
+    restarted.shutdown()
     worker.channel = None           # already shut down: the fixture's close must not redo it
