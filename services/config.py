@@ -14,6 +14,7 @@ section.key=value`` overrides. Range limits are declared on fields with :func:`s
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import tomllib
 import types
@@ -328,6 +329,8 @@ def _convert(value, tp, path: str):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path}: expected a number, got {value!r}")
+        if not math.isfinite(value):   # a NaN passes every limit and disables every comparison
+            raise ConfigError(f"{path}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -463,6 +466,12 @@ def load(path: str | None = None, overrides: typing.Iterable[str] = ()):
 
 def check_deployment(config) -> None:
     """Cross-section rules the per-field limits cannot express."""
+    from .supervisor import SERVICES
+    names = config.supervisor.services
+    unknown = [name for name in names if name not in SERVICES]
+    if unknown or len(set(names)) != len(names):
+        raise ConfigError(f"supervisor.services: {list(names)} must name each of "
+                          f"{sorted(SERVICES)} at most once" + (f"; unknown: {unknown}" if unknown else ""))
     if config.worker.channel in FORBIDDEN_CHANNELS:
         raise ConfigError(f"worker.channel: {config.worker.channel} is forbidden (channel 00 is "
                           "the flat, 03 the fast AO loop); use a zero-point channel 04..11")

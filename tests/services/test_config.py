@@ -52,6 +52,14 @@ def test_unknown_key_is_named(override, key):
     ("sim_wfs.rate_hz=-5", "sim_wfs.rate_hz: -5.0 is below the minimum 0.0"),
     ('cpus.worker="1-"', "cpus: worker = '1-': not a cpu list"),
     ('cpus.solver="3-1"', "cpus: solver = '3-1': the range '3-1' runs backwards"),
+    # a NaN passes every min/max check and makes every comparison false (a timeout that never
+    # fires, a divergence limit that never trips)
+    ("worker.input_timeout_s=nan", "worker.input_timeout_s: expected a finite number, got nan"),
+    ("worker.estimate_rms_limit=nan", "worker.estimate_rms_limit: expected a finite number"),
+    ("algorithm.gain=nan", "algorithm.gain: expected a finite number"),
+    ("dm_sink.saturation_fraction=inf", "dm_sink.saturation_fraction: expected a finite number"),
+    ('supervisor.services=["dm-sink", "bogus"]', r"supervisor.services: .*unknown: \['bogus'\]"),
+    ('supervisor.services=["dm-sink", "dm-sink"]', "supervisor.services: .* at most once"),
 ])
 def test_bad_values_are_named(override, message):
     with pytest.raises(cfg.ConfigError, match=message):
