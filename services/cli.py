@@ -50,9 +50,13 @@ def cmd_up(args) -> int:
 
 def cmd_down(args) -> int:
     from .supervisor import signal_supervisor
-    pid = signal_supervisor(_load(args), args.name or "supervisor")
-    if pid is None:
+    result = signal_supervisor(_load(args), args.name or "supervisor")
+    if result is None:
         print("rtfa down: no supervisor is running", file=sys.stderr)
+        return 1
+    pid, stopped = result
+    if not stopped:
+        print(f"rtfa down: supervisor PID {pid} is still running", file=sys.stderr)
         return 1
     print(f"stopped supervisor (PID {pid})")
     return 0

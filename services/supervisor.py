@@ -8,6 +8,7 @@ READY or OPERATING. Children get the same config file and ``--set`` overrides as
 """
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
@@ -22,6 +23,16 @@ SERVICES = {"sim-wfs": "services.sim_wfs:SimWFS", "sim-camera": "services.sim_ca
 READY_STATES = (State.READY, State.OPERATING)
 STOP_GRACE_S = 3.0
 HEALTHY_AFTER_S = 30.0
+PR_SET_PDEATHSIG = 1
+_libc = ctypes.CDLL(None, use_errno=True)
+
+
+def _stop_with_parent(parent: int) -> None:
+    """In a child between fork and exec: SIGTERM it when its parent dies (even by SIGKILL), so
+    no service runs on unsupervised; at once if the parent is already gone."""
+    _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def service_command(name: str, config_path: str | None, overrides) -> list[str]:
@@ -54,9 +65,12 @@ class Child:
         self.restarts = 0
         self.backoff = 0.0
         self.restart_at = None
+        self.finished = False     # exited 0 (asked to stop: SIGTERM, `rtfa ctl shutdown`)
 
     def start(self, env) -> None:
-        self.process = subprocess.Popen(self.command, env=env)
+        parent = os.getpid()
+        self.process = subprocess.Popen(self.command, env=env,
+                                        preexec_fn=lambda: _stop_with_parent(parent))
         self.started_at = time.monotonic()
 
     @property
@@ -122,8 +136,15 @@ class Supervisor(Service):
                 if child.backoff and now - child.started_at > HEALTHY_AFTER_S:
                     child.backoff = 0.0
                 continue
+            if child.finished:
+                continue
             if child.restart_at is None:
                 code = child.process.returncode
+                if code == 0:
+                    child.finished = True
+                    self.log.notice(f"{child.name} (PID {child.pid}) stopped cleanly (exit code "
+                                    "0, asked to stop): not restarted")
+                    continue
                 if child.restarts >= s.max_restarts:
                     raise RuntimeError(f"{child.name} exited (code {code}) and has been "
                                        f"restarted {child.restarts} times: giving up")
@@ -163,17 +184,22 @@ def stop_processes(processes) -> None:
 
 
 def signal_supervisor(config, instance: str = "supervisor", sig=signal.SIGTERM,
-                      timeout: float = 10.0) -> int | None:
-    """Send ``sig`` to a running supervisor and wait for it to exit; its PID, or None."""
+                      timeout: float | None = None) -> tuple[int, bool] | None:
+    """Send ``sig`` to a running supervisor and wait for it to exit: (its PID, whether it
+    exited), or None when none runs. The default wait covers every child's stop grace."""
     run_dir = run_dir_of(config)
     pid = lock_holder(run_dir, instance)
     if pid is None:
         return None
+    if timeout is None:
+        timeout = STOP_GRACE_S * (len(config.supervisor.services) + 1) + 5.0
     os.kill(pid, sig)
     deadline = time.monotonic() + timeout
-    while lock_holder(run_dir, instance) is not None and time.monotonic() < deadline:
+    while lock_holder(run_dir, instance) is not None:
+        if time.monotonic() > deadline:
+            return pid, False
         time.sleep(0.05)
-    return pid
+    return pid, True
 
 
 if __name__ == "__main__":

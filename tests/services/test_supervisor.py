@@ -121,3 +121,44 @@ def test_a_crashing_service_is_restarted_with_growing_backoff_then_given_up(tmp_
     gaps = np.diff(starts)
     assert len(gaps) == 3
     assert all(gap >= backoff for gap, backoff in zip(gaps, (0.1, 0.2, 0.4)))   # 0.1, 0.2, 0.4 s
+
+
+def test_a_service_that_stops_cleanly_is_not_restarted(tmp_path):
+    """Exit code 0 means it was asked to stop (SIGTERM, `rtfa ctl shutdown`): as systemd's
+    Restart=on-failure, the supervisor leaves it stopped; a crash (exit 7 above) is restarted."""
+    config = load(overrides=[f'run.run_dir="{tmp_path}"', "supervisor.restart_backoff_s=0.05",
+                             'supervisor.services=["sim-camera"]'])
+    supervisor = Supervisor(config)
+    child = supervisor.children[0]
+    child.command = [sys.executable, "-c", "raise SystemExit(0)"]
+    child.start(supervisor.env)
+    child.process.wait(30)
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        supervisor.step()
+    assert child.restarts == 0 and child.finished
+
+
+def test_the_services_stop_when_their_supervisor_is_killed(tmp_path):
+    """SIGKILL of the supervisor (no shutdown runs) must not leave its services running
+    unsupervised: each child gets SIGTERM from the kernel when its parent dies."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c",
+         "import os, sys, time\n"
+         "from services.supervisor import Child\n"
+         "child = Child('sleeper', [sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+         "child.start(dict(os.environ))\n"
+         "print(child.pid, flush=True)\n"
+         "time.sleep(60)\n"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        child_pid = int(parent.stdout.readline())
+        assert pid_alive(child_pid)
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while pid_alive(child_pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not pid_alive(child_pid)
+    finally:
+        parent.kill()
