@@ -344,6 +344,10 @@ class Service:
         except LockError as exc:
             self.log.error(str(exc))
             return 3
+        except OSError as exc:
+            self.log.error(f"run.run_dir: cannot make the instance lock {self._lock.path}: "
+                           f"{exc.strerror}")
+            return 2
         signal.signal(signal.SIGINT, self.request_stop)
         signal.signal(signal.SIGTERM, self.request_stop)
         code = 0

@@ -110,6 +110,19 @@ def test_cpus_pin_a_service_and_a_list_of_no_allowed_cpu_fails_at_configure(depl
     assert "cpus.dm_sink = '4095'" in bad.stderr and "allows CPUs" in bad.stderr
 
 
+def test_a_run_dir_that_cannot_be_made_is_a_clear_exit_2(tmp_path):
+    """/run/rtfa missing and not creatable (no RuntimeDirectory=): a message naming the
+    setting, exit 2 (the units do not restart it), not a traceback."""
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    bad = subprocess.run([sys.executable, "-m", "services.dm_sink", "--set",
+                          f'run.run_dir="{not_a_dir}/run"'], capture_output=True, text=True,
+                         timeout=60, env={**os.environ, "MILK_SHM_DIR": str(tmp_path)})
+    assert bad.returncode == 2
+    assert "run.run_dir: cannot make the instance lock" in bad.stderr
+    assert "Traceback" not in bad.stderr
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
 def test_a_pinned_workers_solver_gets_the_cpus_the_worker_was_started_on_not_the_machines():
     """Started on one CPU (taskset, systemd CPUAffinity=), the solver must not be offered others."""

@@ -85,6 +85,13 @@ def test_units_have_the_required_keys(path):
     assert 0 < int(service["WatchdogSec"]) <= 60
     assert float(service["TimeoutStopSec"]) <= 10     # operators escalate to kill after ~5 s
     assert service["User"] and service["Group"]       # placeholders the installer edits
+    assert service["RestartPreventExitStatus"].split() == ["2", "3"]   # config error, 2nd instance
+    if path.stem != "rtfa-relay":
+        # the example configs' run_dir (tmpfs: gone at a reboot) and state_dir, made by systemd
+        bench = load(str(CONFIGS["bench.toml"]))
+        assert bench.run.run_dir == f"/run/{service['RuntimeDirectory']}"
+        assert bench.run.state_dir == f"/var/lib/{service['StateDirectory']}"
+        assert service["RuntimeDirectoryPreserve"] == "yes"   # shared by the units
     assert values(unit, "Unit", "PartOf") == ["rtfa.target"]
     assert values(unit, "Install", "WantedBy") == ["rtfa.target"]
 
