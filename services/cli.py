@@ -65,6 +65,12 @@ def cmd_down(args) -> int:
 def cmd_status(args) -> int:
     config = _load(args)
     run_dir = run_dir_of(config)
+    if args.ready:
+        status = read_status(run_dir, args.ready) or {}
+        pid = lock_holder(run_dir, args.ready)
+        ready = pid is not None and status.get("pid") == pid and status.get("state") in (
+            State.READY, State.OPERATING)
+        return 0 if ready else 1
     names = ["supervisor", *config.supervisor.services]
     rows = {}
     for name in names:
@@ -123,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     status = sub.add_parser("status", help="state and counters of every service")
     _config_options(status)
     status.add_argument("--json", action="store_true", help="machine-readable output")
+    status.add_argument("--ready", metavar="SERVICE", help="print nothing; exit 0 when SERVICE "
+                        "runs and is READY or OPERATING, else 1 (for start scripts)")
     status.set_defaults(func=cmd_status)
 
     service = sub.add_parser("service", help="run one service in the foreground")

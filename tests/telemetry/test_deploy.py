@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from services import client
-from services.base import State
+from services.base import State, read_status
 from services.cli import build_parser
 from services.config import FORBIDDEN_CHANNELS, ConfigError, load
 from services.supervisor import SERVICES
@@ -197,7 +197,6 @@ def launcher(tmp_path):
 
 
 def wait_status(run_dir, name, predicate, timeout=30):
-    from services.base import read_status
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         status = read_status(str(run_dir), name)
@@ -211,7 +210,10 @@ def test_tmux_launcher_start_status_stop(launcher):
     started = launcher("start")
     assert started.returncode == 0, started.stderr
     assert "dm-sink: started in tmux session rtfa-dm-sink" in started.stdout
-    status = wait_status(launcher.run_dir, "dm-sink", lambda s: s["state"] == State.OPERATING)
+    # each service is ready before the next is started (stale streams cannot race)
+    assert started.stdout.index("dm-sink: ready") < started.stdout.index("relay: started")
+    status = read_status(str(launcher.run_dir), "dm-sink")
+    assert status["state"] in (State.READY, State.OPERATING)
     shown = launcher("status")
     assert shown.returncode == 0, shown.stdout + shown.stderr
     assert f"dm-sink      running   PID {status['pid']}" in shown.stdout
