@@ -19,6 +19,7 @@ import copy
 import multiprocessing
 import os
 import pickle
+import signal
 import threading
 import time
 
@@ -74,7 +75,12 @@ def unpack(meta: bytes, receive) -> object:
 
 
 def _serve(conn, blas_threads: int) -> None:
-    """The child: solve each job until told to stop or the worker's end of the pipe closes."""
+    """The child: solve each job until told to stop or the worker's end of the pipe closes.
+
+    SIGINT is ignored: Ctrl-C in the worker's terminal (``rtfa-tmux stop``) reaches the whole
+    process group; the worker then stops and closes this child itself, and a solve in flight
+    must not die with a KeyboardInterrupt meanwhile."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     from threadpoolctl import threadpool_limits
     normal_priority()
     threadpool_limits(blas_threads)

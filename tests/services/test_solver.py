@@ -1,6 +1,7 @@
 """The worker's solver child process: same results as an in-process solve, errors named, the
 child never outlives its worker."""
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -58,6 +59,16 @@ def test_child_solve_equals_the_in_process_solve(snapshot, solver, method):
     np.testing.assert_array_equal(there.coefficients, here.coefficients)
     np.testing.assert_array_equal(there.phase, here.phase)
     assert there.residual_rms == here.residual_rms and there.method == method
+
+
+def test_ctrl_c_in_the_workers_terminal_does_not_kill_the_child(snapshot, solver):
+    """A terminal's Ctrl-C goes to the whole process group, the child included."""
+    solver.solve(snapshot, "joint")                    # serving (past its start-up imports)
+    os.kill(solver.pid, signal.SIGINT)
+    time.sleep(0.2)
+    assert pid_alive(solver.pid)
+    np.testing.assert_allclose(solver.solve(snapshot, "AL").coefficients,
+                               snapshot.solve("AL").coefficients, rtol=1e-10)
 
 
 def test_a_failing_solve_is_named_and_the_child_keeps_serving(snapshot, solver):
