@@ -234,6 +234,8 @@ class SupervisorConfig:
     restart_backoff_s: float = setting(0.5, min=0.0)
     restart_backoff_max_s: float = setting(10.0, min=0.0)
     max_restarts: int = setting(10, min=0)
+    hang_timeout_s: float = setting(10.0, min=0.0, help="a running service whose status file is "
+                                    "older than this is killed and restarted (0: off)")
 
 
 SERVICE_SECTIONS: dict[str, type] = {
@@ -478,6 +480,11 @@ def check_deployment(config) -> None:
     size = config.algorithm.region_size
     if size % 2 == 0:
         raise ConfigError(f"algorithm.region_size: must be odd, got {size}")
+    hang = config.supervisor.hang_timeout_s
+    if hang and hang < 3.0 / config.run.publish_hz:
+        raise ConfigError(f"supervisor.hang_timeout_s: {hang} s is under three status periods "
+                          f"(run.publish_hz = {config.run.publish_hz}): a live service would be "
+                          "killed")
     check_endpoints(config)
 
 

@@ -135,6 +135,7 @@ class Supervisor(Service):
             if child.running():
                 if child.backoff and now - child.started_at > HEALTHY_AFTER_S:
                     child.backoff = 0.0
+                self._kill_if_hung(child)
                 continue
             if child.finished:
                 continue
@@ -160,6 +161,21 @@ class Supervisor(Service):
                 self.log.notice(f"restarted {child.name} (PID {child.pid}), restart "
                                 f"{child.restarts}")
         time.sleep(0.05)
+
+    def _kill_if_hung(self, child: Child) -> None:
+        """SIGKILL a child whose status file (rewritten ``run.publish_hz`` times a second by its
+        loop) is older than ``supervisor.hang_timeout_s`` (a hung or stopped process; systemd's
+        watchdog does this for the units); it is then restarted as a crash."""
+        limit = self.config.supervisor.hang_timeout_s
+        status = read_status(self.run_dir, child.name) if limit else None
+        if not status or status.get("pid") != child.pid:
+            return                     # not published yet (starting)
+        age = time.time() - status["time"]
+        if age > limit:
+            self.log.error(f"{child.name} (PID {child.pid}) has not published for {age:.1f} s "
+                           f"(supervisor.hang_timeout_s {limit:g}): killed")
+            child.process.kill()
+            child.process.wait()
 
     def status(self) -> dict:
         return {"children": {c.name: {"pid": c.pid, "running": c.running(),

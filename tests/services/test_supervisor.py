@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from services.base import State
-from services.config import load
+from services.base import State, status_path
+from services.config import ConfigError, load
 from services.report import TruthNCPA
 from services.supervisor import Supervisor
 from streams import Stream
@@ -162,3 +162,28 @@ def test_the_services_stop_when_their_supervisor_is_killed(tmp_path):
         assert not pid_alive(child_pid)
     finally:
         parent.kill()
+
+
+def test_a_hung_service_is_killed_and_restarted(tmp_path):
+    """A service whose status file stops being rewritten (hung, or SIGSTOPped) is killed and
+    restarted like a crash."""
+    config = load(overrides=[f'run.run_dir="{tmp_path}"', "supervisor.hang_timeout_s=0.5",
+                             "run.publish_hz=10", "supervisor.restart_backoff_s=0.05",
+                             'supervisor.services=["sim-camera"]'])
+    supervisor = Supervisor(config)
+    child = supervisor.children[0]
+    path = status_path(str(tmp_path), "sim-camera")
+    child.command = [sys.executable, "-c",            # publishes once, then hangs
+                     "import json, os, time\n"
+                     f"open({path!r}, 'w').write(json.dumps({{'pid': os.getpid(), "
+                     "'time': time.time(), 'state': 5}))\n"
+                     "time.sleep(60)\n"]
+    child.start(supervisor.env)
+    first = child.pid
+    deadline = time.monotonic() + 20
+    while child.restarts == 0 and time.monotonic() < deadline:
+        supervisor.step()
+    assert child.restarts == 1 and child.pid != first and not pid_alive(first)
+    child.process.kill()
+    with pytest.raises(ConfigError, match="hang_timeout_s: 0.5 s is under three status periods"):
+        load(overrides=["supervisor.hang_timeout_s=0.5", "run.publish_hz=1"])
