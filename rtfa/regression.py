@@ -129,12 +129,7 @@ class RegressionForm:
                 first = self._quadratic.start + j * k
                 np.multiply(np.conj(modes[j]), modes, out=out[first : first + k])
             return out
-        re, im = np.ascontiguousarray(fields.real), np.ascontiguousarray(fields.imag)
-        # 2 Re(i conj(E_0) E_k) = -2 Im(conj(E_0) E_k) = -2 (Re E_0 Im E_k - Im E_0 Re E_k)
-        linear = out[self._linear]
-        np.multiply(im[1 : k + 1], re[0], out=linear)
-        linear -= re[1 : k + 1] * im[0]
-        linear *= -2.0
+        re, im = self._phase_linear_rows(fields, out)
         if not self.quadratic:
             return out
         # (2 - d_kl) Re(conj(E_k) E_l) = (2 - d_kl) (Re E_k Re E_l + Im E_k Im E_l), k <= l: mode
@@ -158,6 +153,17 @@ class RegressionForm:
             products -= cross
         return out
 
+    def _phase_linear_rows(self, fields: np.ndarray, out: np.ndarray):
+        """Write 2 Re(i conj(E_0) E_k) = -2 (Re E_0 Im E_k - Im E_0 Re E_k) into the linear
+        block of ``out``; returns the fields' real and imaginary parts (contiguous)."""
+        k = self.n_modes
+        re, im = np.ascontiguousarray(fields.real), np.ascontiguousarray(fields.imag)
+        linear = out[self._linear]
+        np.multiply(im[1 : k + 1], re[0], out=linear)
+        linear -= re[1 : k + 1] * im[0]
+        linear *= -2.0
+        return re, im
+
     def real_rows(self, fields: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Rows h_r (n_unknowns, ...) float64 of the real parameterisation x_r (module docstring)
         of frames whose fields (F, ...) are given, written into ``out`` if given: the phase
@@ -173,12 +179,9 @@ class RegressionForm:
         if self.planet:
             planet = fields[self.planet_field]
             out[self.planet_column] = planet.real**2 + planet.imag**2
-        re, im = np.ascontiguousarray(fields.real), np.ascontiguousarray(fields.imag)
-        # 2 Re h_k = 2 (Im E_0 Re E_k - Re E_0 Im E_k), -2 Im h_k = -2 (Re E_0 Re E_k + Im E_0 Im E_k)
-        real_part, imaginary_part = out[self._linear], out[self._conjugate]
-        np.multiply(im[1 : k + 1], re[0], out=real_part)
-        real_part -= re[1 : k + 1] * im[0]
-        real_part *= -2.0
+        re, im = self._phase_linear_rows(fields, out)     # 2 Re h_k: Re a's rows
+        # -2 Im h_k = -2 (Re E_0 Re E_k + Im E_0 Im E_k): Im a's rows
+        imaginary_part = out[self._conjugate]
         np.multiply(re[1 : k + 1], re[0], out=imaginary_part)
         imaginary_part += im[1 : k + 1] * im[0]
         imaginary_part *= -2.0

@@ -363,8 +363,13 @@ def test_settings_change_while_running(bench_factory):
     assert worker.settings["gain"] == 0.0 and worker.settings["method"] == "joint"
 
 
-def test_a_camera_without_dm_keywords_skips_settle_frames(bench_factory):
-    bench = bench_factory("worker.settle_frames=5", hardware_camera=True)
+@pytest.mark.parametrize("keywordless_combiner", [False, True], ids=["dm-sink", "DMcomb-like"])
+def test_a_camera_without_dm_keywords_skips_settle_frames(bench_factory, keywordless_combiner):
+    """Without the camera's DMCNT/DMFRAME the worker skips settle_frames once the combined DM
+    holds its command: C04 says so (our dm-sink), or, from a combiner that writes no C<nn>
+    (CACAO's DMcomb), the combined stream's next write (the loop used to stall there)."""
+    bench = bench_factory("worker.settle_frames=5", hardware_camera=True,
+                          keywordless_combiner=keywordless_combiner)
     worker = bench.worker
     initial = bench.residual_variance()
     worker.control_loop("close")
@@ -374,24 +379,7 @@ def test_a_camera_without_dm_keywords_skips_settle_frames(bench_factory):
         while worker.accumulator.frames == 0:
             bench.frame()
             waited += 1
-        # one frame for dm00disp to show the command (C04), then settle_frames skipped
-        assert waited == 6 and worker.counters["discarded"] - discarded == 5
-    assert bench.residual_variance() < initial / 30
-
-
-def test_a_combiner_without_channel_keywords_keeps_the_loop_updating(bench_factory):
-    """CACAO's DMcomb writes no C<nn>: the worker takes the combined stream's next write as the
-    one holding its command, then skips settle_frames (it used to wait for ever)."""
-    bench = bench_factory("worker.settle_frames=5", hardware_camera=True, keywordless_combiner=True)
-    worker = bench.worker
-    initial = bench.residual_variance()
-    worker.control_loop("close")
-    for update in range(1, 4):
-        bench.until(lambda: worker.counters["updates"] >= update)
-        discarded, waited = worker.counters["discarded"], 0
-        while worker.accumulator.frames == 0:
-            bench.frame()
-            waited += 1
+        # one frame for dm00disp to show the command, then settle_frames skipped
         assert waited == 6 and worker.counters["discarded"] - discarded == 5
     assert worker.loop_closed
     assert bench.residual_variance() < initial / 30
