@@ -137,7 +137,8 @@ class Accumulator:
     form : "phase" (real, phase only; default) or "complex" (the paper's x, with the log-amplitude).
     quadratic : keep the product unknowns (False: the paper's future-work linear-only trade-off).
     second_order : keep the second-order field term -phi_u^2/2 (phase form).
-    weighting : photon-noise weights 1 / max(I_model, 1) (iteratively reweighted at solve time).
+    weighting : photon-noise weights 1 / max(I_model, I_observed / 2, 1) (iteratively reweighted
+        at solve time; see rtfa.solvers).
     max_frames : capacity; ``add`` raises once full (solve, then ``reset``).
     operating_point : (K,) real coefficients a_0 (rad) of a prior NCPA estimate about which the
         model is linearised: every field, the planet's included, carries exp(i sum_k a_0k psi_k),

@@ -169,7 +169,7 @@ class RegressionForm:
         of frames whose fields (F, ...) are given, written into ``out`` if given: the phase
         form's :meth:`rows`; for the complex form, with h_k = i conj(E_0) E_k and
         C_kl = conj(E_k) E_l, [|E_p|^2, 2 Re h_k, -2 Im h_k, products] where pair (k, l) holds
-        2 Re C_kl (k < l), |E_k|^2 (k = l) or 2 Im C_lk (k > l)."""
+        2 Re C_kl (k < l), |E_k|^2 (k = l) or 2 Im C_kl = -2 Im C_lk (k > l, the row of Im x_lk)."""
         if self.form == "phase":
             return self.rows(fields, out)
         fields = np.asarray(fields)
@@ -188,7 +188,7 @@ class RegressionForm:
         if not self.quadratic:
             return out
         # mode j's run of pairs (j, l): l >= j: Re E_j (2 Re E_l) + Im E_j (2 Im E_l), halved at
-        # l = j; l < j: Re E_j (2 Im E_l) - Im E_j (2 Re E_l) = 2 Im C_lj.
+        # l = j; l < j: Re E_j (2 Im E_l) - Im E_j (2 Re E_l) = 2 Im C_jl = -2 Im C_lj (Im x_lj's).
         products = out[self._quadratic]
         doubled_re, doubled_im = 2.0 * re[1 : k + 1], 2.0 * im[1 : k + 1]
         scratch = np.empty_like(doubled_re)

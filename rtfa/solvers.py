@@ -12,8 +12,12 @@ joint normal matrix is the sum over pixels of the planet-eliminated M_p).
 - AL: the mean over the region's pixels of the PL solutions (paper Sec. 2).
 - joint: one common a (and products) for all pixels, with one u^2 per pixel eliminated by the
   Schur complement, so the system solved is only n_unknowns - 1 wide.
-- weighting: iteratively reweighted least squares for photon noise: an unweighted solve gives
-  I_model = A + h.x, then every row is weighted by 1 / max(I_model, 1) and solved again.
+- weighting: iteratively reweighted least squares for photon noise (Var y = E[I] photons): an
+  unweighted solve gives I_model = A + h.x, then every row is weighted by 1 / max(I_model,
+  I_observed / 2, 1) and solved again. The floor at half the observed counts keeps a row the
+  model predicts near or below zero (its truncation error can exceed the signal) from taking a
+  weight ~ its true intensity times that of the others: at high flux such a few dozen rows
+  carried nearly all the weight and the weighted estimate was worse than the plain one.
 """
 
 from __future__ import annotations
@@ -254,7 +258,8 @@ def solve_fields(form: RegressionForm, fields: np.ndarray, y: np.ndarray, model_
     if weighting:
         y = y.astype(np.float64)
         predicted = model_intensity + _predicted(form, fields, x_pix)
-        x_pix, cond, _ = run(normal_matrices(form, fields, y, np.sqrt(1.0 / np.maximum(predicted, 1.0))))
+        variance = np.maximum(np.maximum(predicted, 0.5 * (model_intensity + y)), 1.0)
+        x_pix, cond, _ = run(normal_matrices(form, fields, y, np.sqrt(1.0 / variance)))
         ssr = np.sum((y - _predicted(form, fields, x_pix)) ** 2)
     residual = float(np.sqrt(ssr / (n_pix * frames)))
     x_pix = form.from_real(x_pix)

@@ -8,6 +8,7 @@ from rtfa.regression import RegressionForm
 from rtfa.solvers import _consistency, _ridge_solve, solve_fields
 
 from conftest import TRUE_A, relative_error
+from synthetic import SyntheticBench
 
 
 def accumulate(model, basis, run, frames=300, **options):
@@ -195,6 +196,46 @@ def test_photon_noise_weighting(bench, basis, model, run):
     weighted = rtfa.estimate(model, basis, residuals[:300], noisy, method="joint", weighting=True)
     assert relative_error(weighted.coefficients, TRUE_A) < 0.08
     assert relative_error(weighted.coefficients, TRUE_A) < relative_error(plain.coefficients, TRUE_A) + 0.02
+
+
+def test_weighting_beats_plain_least_squares_when_photon_noise_dominates():
+    """Frames that follow the model exactly plus Poisson noise (4e6 photons per frame, a few
+    photons in the dark pixels): weights 1/Var(y) must help, as the Gauss-Markov theorem says."""
+    bench = SyntheticBench(star_photons=4e6, seed=11)
+    basis = bench.zernikes([43, 44, 45, 46])
+    model = rtfa.InstrumentModel(**bench.model_kwargs(), precision="double")
+    residuals = bench.residual_phases(300)
+    acc = rtfa.Accumulator(model, basis, max_frames=300)
+    for phase, image in zip(residuals, bench.frames(residuals, np.tensordot(TRUE_A, basis, axes=1))):
+        acc.add(phase, image)
+    snap, form = acc.snapshot(), acc.form
+    x = np.concatenate([TRUE_A, [TRUE_A[k] * TRUE_A[l] for k, l in form.products]])
+    exact = np.maximum(snap.model_intensity + snap.rows @ x, 0.0)        # (P, T) photons
+    errors = {False: [], True: []}
+    for seed in range(2):
+        y = np.random.default_rng(seed).poisson(exact) - snap.model_intensity
+        for weighting in errors:
+            solved = solve_fields(form, snap.fields, y, snap.model_intensity, "joint", weighting)[0]
+            errors[weighting].append(relative_error(solved[form.linear_columns], TRUE_A))
+    assert np.mean(errors[True]) < 0.7 * np.mean(errors[False]), errors
+
+
+def test_weighting_does_not_depend_on_the_flux_of_noiseless_frames():
+    """Weights 1/I scale with the flux, so on noiseless frames the weighted estimate is the same
+    at any flux. It was not: at 4e11 photons per frame a few dozen rows the first solve
+    predicted below zero took weight 1 (the floor) against ~1e-7 for the rest, and the weighted
+    second-order estimate was 7.8 % off instead of 1 %."""
+    errors = []
+    for flux in (4e7, 4e11):
+        bench = SyntheticBench(star_photons=flux, seed=11)
+        basis = bench.zernikes([43, 44, 45, 46])
+        model = rtfa.InstrumentModel(**bench.model_kwargs())
+        residuals = bench.residual_phases(300)
+        images = bench.frames(residuals, np.tensordot(TRUE_A, basis, axes=1))
+        result = rtfa.estimate(model, basis, residuals, images, method="joint", second_order=True,
+                               weighting=True)
+        errors.append(relative_error(result.coefficients, TRUE_A))
+    assert errors[1] == pytest.approx(errors[0], rel=0.05) and errors[1] < 0.02, errors
 
 
 def test_fa_planet_column_recovers_contrast(bench, basis, model):
