@@ -46,14 +46,16 @@ class EstimateResult:
     complex_coefficients : (K,) complex a (form="complex"; Im(a) = -log-amplitude), else None.
     log_amplitude : (N, N) estimated log-amplitude -sum_k Im(a_k) psi_k (complex form), else None.
     planet_flux : common planet/star contrast u^2 (the i_p column is computed with the star's
-        photometry), or None without a planet column. PL/AL/joint combine the per-pixel values
-        weighted by sum_t i_p^2 (their information).
+        photometry), or None without a planet column. AL and joint combine the per-pixel values
+        weighted by sum_t i_p^2 (their information); PL reports its pixel's.
     planet_photons : planet_flux times the model's star photons per frame, or None.
     planet_flux_per_pixel : (S, S) per-pixel u^2 over the search box, or None.
     pixel_coefficients : (S*S, K) per-pixel Re(a) for PL/AL, else None.
     condition_number : cond of the equilibrated system solved (joint: exact, of the Schur-reduced
-        system; PL/AL: max over pixels of the Cholesky-diagonal estimate, a lower bound).
-    residual_rms : rms of y - H x over all rows, photons per pixel per frame (unweighted).
+        system; AL: max over pixels of the Cholesky-diagonal estimate, a lower bound; PL: its
+        pixel's).
+    residual_rms : rms of y - H x over all rows (PL: its pixel's), photons per pixel per frame
+        (unweighted).
     consistency : ``product_mismatch`` |x_products - a_k* a_l| / |x_products|, the quadratic
         block against the linear estimate (relative; None without products). The complex form's
         x_a* = conj(x_a), real u^2 and real x_kk hold exactly: it is solved in its real
@@ -249,10 +251,11 @@ def solve_fields(form: RegressionForm, fields: np.ndarray, y: np.ndarray, model_
     scale = np.where(scale > 0, scale, 1.0)
 
     def run(aug):
+        """(x per pixel, cond, sum of squared residuals): per pixel (P,) for PL/AL."""
         if method == "joint":
             return _solve_joint(aug, form.planet, scale)
         x, cond = _ridge_solve(aug[:, :n_unk, :n_unk], aug[:, :n_unk, n_unk], scale)
-        return x, float(cond.max()), _residual_ms(aug, x).sum()
+        return x, cond, _residual_ms(aug, x)
 
     x_pix, cond, ssr = run(normals)
     if weighting:
@@ -260,16 +263,17 @@ def solve_fields(form: RegressionForm, fields: np.ndarray, y: np.ndarray, model_
         predicted = model_intensity + _predicted(form, fields, x_pix)
         variance = np.maximum(np.maximum(predicted, 0.5 * (model_intensity + y)), 1.0)
         x_pix, cond, _ = run(normal_matrices(form, fields, y, np.sqrt(1.0 / variance)))
-        ssr = np.sum((y - _predicted(form, fields, x_pix)) ** 2)
-    residual = float(np.sqrt(ssr / (n_pix * frames)))
+        ssr = np.sum((y - _predicted(form, fields, x_pix)) ** 2, axis=-1)
     x_pix = form.from_real(x_pix)
-    if method == "PL":
-        x = x_pix[n_pix // 2 if pixel is None else pixel]
+    if method == "PL":          # one pixel alone: its unknowns, planet, residual and cond
+        chosen = n_pix // 2 if pixel is None else pixel
+        x, cond, residual = x_pix[chosen], float(cond[chosen]), np.sqrt(ssr[chosen] / frames)
     else:
         x = x_pix.mean(axis=0)
-    if form.planet:
-        info = normals[:, form.planet_column, form.planet_column]  # sum_t |i_p|^2 per pixel
-        x = x.copy()
-        x[form.planet_column] = np.sum(info * x_pix[:, form.planet_column]) / np.sum(info)
+        cond, residual = float(np.max(cond)), np.sqrt(np.sum(ssr) / (n_pix * frames))
+        if form.planet:
+            info = normals[:, form.planet_column, form.planet_column]  # sum_t |i_p|^2 per pixel
+            x[form.planet_column] = np.sum(info * x_pix[:, form.planet_column]) / np.sum(info)
+    residual = float(residual)
     underdetermined = method != "joint" and frames < n_unk
     return x, x_pix, cond, residual, underdetermined

@@ -250,6 +250,27 @@ def test_fa_planet_column_recovers_contrast(bench, basis, model):
     assert relative_error(res.coefficients, TRUE_A) < 0.02
 
 
+def test_pl_reports_its_own_pixels_planet_residual_and_condition(bench, basis, model):
+    """PL is one pixel alone (paper Sec. 2): its planet flux, residual and condition number are
+    that pixel's, not combinations over the box (AL's)."""
+    residuals = bench.residual_phases(60)
+    images = bench.frames(residuals, np.tensordot(TRUE_A, basis, axes=1), planet=(0.0, 3.5),
+                          contrast=1e-4)
+    acc = rtfa.Accumulator(model, basis, planet=(0.0, 3.5), max_frames=60)
+    for phase, image in zip(residuals, images):
+        acc.add(phase, image)
+    al = acc.solve("AL")
+    squares, conds = [], []
+    for pixel in range(model.n_pixels):
+        pl = acc.solve("PL", pixel=pixel)
+        assert pl.planet_flux == pl.planet_flux_per_pixel.ravel()[pixel]
+        np.testing.assert_array_equal(pl.coefficients, pl.pixel_coefficients[pixel])
+        squares.append(pl.residual_rms**2)
+        conds.append(pl.condition_number)
+    assert np.mean(squares) == pytest.approx(al.residual_rms**2, rel=1e-9)  # AL's is all rows
+    assert max(conds) == al.condition_number and min(conds) < al.condition_number
+
+
 def test_snapshot_is_independent_of_later_adds(model, basis, run):
     residuals, images = run
     acc = accumulate(model, basis, run, frames=60)
