@@ -209,7 +209,7 @@ def follow(stream):
     """``stream`` itself, or the stream re-opened when its writer re-created the file (a new
     inode); the old mapping is closed. FileNotFoundError when the file is gone."""
     from streams import Stream
-    if os.stat(stream.path).st_ino == stream.inode:
+    if not stream.replaced():
         return stream
     new = Stream.open_path(stream.path)
     stream.close()

@@ -136,10 +136,12 @@ class DMSinkConfig:
     """The DM combiner (CACAO DMcomb): sums the channels, validates, clips, trips."""
 
     poll_s: float = setting(0.0005, min=0.0, max=1.0, help="channel poll period, s")
-    saturation_fraction: float = setting(0.05, min=0.0, max=1.0,
+    saturation_fraction: float = setting(0.05, min=0.0, max=0.99,
                                          help="share of clipped actuators counted as saturated")
-    saturation_frames: int = setting(10, min=1,
+    saturation_frames: int = setting(10, min=1, max=1_000_000,
                                      help="consecutive saturated updates that trip the loop")
+    zero_channels: tuple[int, ...] = setting((), help="channels `zero` clears (empty: the "
+                                             "worker's, worker.channel); never 00 or 03")
     control: str = setting("", help="ZeroMQ REP control endpoint, e.g. tcp://127.0.0.1:7713 "
                                     "('' = none)")
     telemetry: str = setting("", help="ZeroMQ PUB telemetry endpoint, e.g. tcp://127.0.0.1:7703 "
@@ -474,6 +476,11 @@ def check_deployment(config) -> None:
     if unknown or len(set(names)) != len(names):
         raise ConfigError(f"supervisor.services: {list(names)} must name each of "
                           f"{sorted(SERVICES)} at most once" + (f"; unknown: {unknown}" if unknown else ""))
+    for channel in config.dm_sink.zero_channels:
+        if channel in FORBIDDEN_CHANNELS or not 0 < channel < DM_CHANNELS:
+            raise ConfigError(f"dm_sink.zero_channels: {channel} is not a zero-point channel "
+                              f"1..{DM_CHANNELS - 1} other than {FORBIDDEN_CHANNELS[1]:02d} (the "
+                              "fast AO loop's)")
     if config.worker.channel in FORBIDDEN_CHANNELS:
         raise ConfigError(f"worker.channel: {config.worker.channel} is forbidden (channel 00 is "
                           "the flat, 03 the fast AO loop); use a zero-point channel 04..11")

@@ -4,8 +4,11 @@ It creates the channels ``<dm>00..<dm>11`` and the combined stream ``<dm>`` (``d
 float32 OPD in metres of the DM command shape: (N, N) for the ideal DM (an OPD map on the pupil
 grid), (n_actuators, n_actuators) for the actuator DM. When the sum of the channels' cnt0
 changes it validates each changed channel, sums them, clips to ±``dm.stroke_limit`` and writes
-the combined stream. A channel frame that is non-finite (or a channel re-created with the wrong
-shape/type) is refused: its last good frame is kept and the refusal logged and counted.
+the combined stream. A channel frame that is non-finite or that its writer left mid-write (the
+write flag held), or a channel re-created with the wrong shape/type, is refused: its last good
+frame is kept and the refusal logged (once per cause) and counted. An existing channel of
+another shape or type at start is an error naming it: it is never replaced (it may be another
+team's, or the flat).
 
 Keywords on the combined stream (set after each write):
   ``C00``..``C11`` the channel cnt0 values this combination used (a writer waits on its own to
@@ -15,13 +18,13 @@ Keywords on the combined stream (set after each write):
 
 Control (``dm_sink.control``): ``loop open`` trips every loop (bumps ``TRIPCNT``); ``loop
 close`` is refused (each controller closes its own loop); ``set saturation_fraction|
-saturation_frames``; ``zero`` trips the loops then zeroes channels 01..11 (never the flat, 00);
+saturation_frames``; ``zero`` trips the loops then zeroes ``dm_sink.zero_channels`` (default the
+worker's channel; never the flat, 00, or the fast AO loop, 03);
 ``save`` writes the channels and the combined shape to ``<state_dir>/<instance>.state.npz`` (a
 snapshot: channels live in shared memory and survive a dm-sink restart, nothing is reloaded).
 """
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np
@@ -29,7 +32,7 @@ import numpy as np
 from rtfa.optics import PupilGrid
 from simulators.camera import bench_pupil
 from simulators.dm import DeformableMirror
-from streams import Stream, StreamFormatError
+from streams import Stream, StreamError, StreamFormatError
 
 from .base import Service, State, state_dir_of
 from .config import DM_CHANNELS, DMSinkConfig, channel_name
@@ -38,6 +41,7 @@ from .state import save_state, state_path
 
 INODE_CHECK_S = 1.0
 COMBINED_KEYWORDS = 32
+LATEST_TIMEOUT_S = 2e-4     # a channel's write flag held longer: a writer killed mid-frame
 
 
 def dm_command_shape(config) -> tuple[int, int]:
@@ -85,6 +89,7 @@ class DMSink(Service):
         self._scratch = np.empty(self.shape, np.float32)
         self._total = np.zeros(self.shape, np.float32)
         self._last_sum = -1
+        self._refusals: list[str | None] = [None] * DM_CHANNELS   # each channel's last cause
         self._next_inode_check = 0.0
         self.combinations = 0
         self.refused = 0
@@ -95,24 +100,33 @@ class DMSink(Service):
     def connect(self) -> bool:
         self.channels = [self._open_or_create(channel_name(self.config, i))
                          for i in range(DM_CHANNELS)]
+        total = self._gather()          # the sum first: dm00disp is never left zeroed
         self.combined = Stream.create(self.config.streams.dm, self.shape, "float32",
                                       ring=self.config.streams.ring,
                                       keywords=COMBINED_KEYWORDS)
         self.combined.keywords["TRIPCNT"] = 0
         self.log.notice(f"combining {DM_CHANNELS} channels of shape {self.shape} into "
                         f"{self.config.streams.dm}, stroke limit {self.stroke:.3g} m")
-        self._combine()
+        self._publish(total)
         return True
 
     def _open_or_create(self, name: str) -> Stream:
-        """Keep an existing channel of the right shape (its writer keeps its handle)."""
+        """An existing channel (its writer keeps its handle), or a new one. One of another shape
+        or type is an error (ValueError naming both): never replaced, it may hold the flat or
+        another team's offsets. An unreadable file (half made, corrupt) is replaced."""
         try:
             s = Stream.open(name)
+        except FileNotFoundError:
+            pass
+        except StreamFormatError as exc:
+            self.log.warning(f"{name}: unreadable ({exc}); re-created")
+        else:
             if s.shape == self.shape and s.dtype == np.float32:
                 return s
             s.close()
-        except (FileNotFoundError, StreamFormatError):
-            pass
+            raise ValueError(f"{name} exists with shape {s.shape} dtype {s.dtype}; this DM is "
+                             f"{self.shape} float32 ([dm] config). Not replaced: remove it "
+                             "(rtfa stream rm) if it is no longer used")
         return Stream.create(name, self.shape, "float32", ring=self.config.streams.ring)
 
     def step(self) -> None:
@@ -129,38 +143,58 @@ class DMSink(Service):
     def _follow_recreated_channels(self) -> None:
         for i, s in enumerate(self.channels):
             try:
-                if os.stat(s.path).st_ino == s.inode:
+                if not s.replaced():
                     continue
                 new = Stream.open_path(s.path)
             except (FileNotFoundError, StreamFormatError):
                 continue
             if new.shape != self.shape or new.dtype != np.float32:
                 self._refuse(i, f"re-created with shape {new.shape} dtype {new.dtype}, expected "
-                                f"{self.shape} float32")
+                                f"{self.shape} float32", f"shape {new.inode}")
                 new.close()
                 continue
             s.close()
             self.channels[i] = new
+            self._used[i] = -1          # its cnt0 restarts: combined whatever it is
             self._last_sum = -1
 
-    def _refuse(self, index: int, why: str) -> None:
+    def _refuse(self, index: int, why: str, cause: str) -> None:
+        """Keep channel ``index``'s last good frame; count it, and log it once per ``cause``."""
         self.refused += 1
-        self.log.warning(f"refused {channel_name(self.config, index)}: {why}; keeping its last "
-                         "good frame")
+        if self._refusals[index] != cause:
+            self._refusals[index] = cause
+            self.log.warning(f"refused {channel_name(self.config, index)}: {why}; keeping its "
+                             "last good frame")
 
     def _combine(self) -> None:
+        self._publish(self._gather())
+
+    def _gather(self) -> int:
+        """Take each channel's new frame into its last good one (refusing non-finite frames and
+        frames held mid-write); returns the sum of the channels' cnt0."""
         total_cnt = 0
         for i, s in enumerate(self.channels):
             cnt = s.cnt0
             total_cnt += cnt
             if cnt == self._used[i]:
                 continue
-            _, info = s.latest(self._scratch)
+            self._used[i] = cnt
+            try:
+                _, info = s.latest(self._scratch, timeout=LATEST_TIMEOUT_S)
+            except StreamError:
+                self._refuse(i, f"frame {cnt}: its writer holds the write flag (killed "
+                                "mid-frame?)", f"stuck {s.inode}")
+                continue
             self._used[i] = info.cnt0
             if not np.isfinite(self._scratch).all():
-                self._refuse(i, f"frame {info.cnt0} holds non-finite values")
+                self._refuse(i, f"frame {info.cnt0} holds non-finite values", "non-finite")
                 continue
             self._good[i] = self._scratch
+            self._refusals[i] = None
+        return total_cnt
+
+    def _publish(self, total_cnt: int) -> None:
+        """Sum the good frames, clip, write the combined stream and its keywords."""
         np.sum(self._good, axis=0, out=self._total)
         saturated = np.abs(self._total) >= self.stroke
         np.clip(self._total, -self.stroke, self.stroke, out=self._total)
@@ -209,14 +243,17 @@ class DMSink(Service):
         self.log.notice(f"setting {key} = {value}")
 
     def control_zero(self) -> None:
-        """Trip the loops, then zero channels 01..11 and recombine (the flat, 00, stays)."""
+        """Trip the loops, then zero the rtfa channels (``dm_sink.zero_channels``, default the
+        worker's) and recombine. Never the flat (00) nor the fast AO loop (03): other
+        controllers' channels are theirs to zero."""
         self._require_connected()
         self._trip("zero requested")
         zeros = np.zeros(self.shape, np.float32)
-        for s in self.channels[1:]:
-            s.write(zeros)
+        channels = self.config.dm_sink.zero_channels or (self.config.worker.channel,)
+        for i in channels:
+            self.channels[i].write(zeros)
         self._combine()
-        self.log.notice(f"channels 01..{DM_CHANNELS - 1:02d} zeroed")
+        self.log.notice(f"channels {', '.join(f'{i:02d}' for i in channels)} zeroed")
 
     def control_save(self) -> None:
         self._require_connected()

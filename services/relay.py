@@ -22,7 +22,6 @@ milkzmq peers. 3-D streams are not relayed (the header carries two axes).
 """
 from __future__ import annotations
 
-import os
 import struct
 import time
 from dataclasses import dataclass
@@ -82,6 +81,9 @@ class _Credit:
     last_sent: float = -float("inf")
 
 
+LATEST_TIMEOUT_S = 0.001   # a write flag held longer: a stuck stream, skipped this time
+
+
 class _Source:
     """One relayed stream: opened lazily, re-opened when re-created, framed once per cnt0."""
 
@@ -102,7 +104,7 @@ class _Source:
         s = self.stream
         if s is not None:
             try:
-                if os.stat(s.path).st_ino == s.inode:
+                if not s.replaced():
                     return s
             except FileNotFoundError:
                 pass
@@ -131,7 +133,7 @@ class _Source:
             self._pixels = np.frombuffer(self._message, s.dtype, offset=HEADER_SIZE
                                          ).reshape(s.shape)
         if s.cnt0 != self._framed_cnt0:
-            _, info = s.latest(out=self._pixels)
+            _, info = s.latest(out=self._pixels, timeout=LATEST_TIMEOUT_S)
             size0 = s.shape[-1]
             size1 = s.shape[0] if len(s.shape) == 2 else 0
             sec, nsec = divmod(info.atime_ns, 1_000_000_000)
@@ -245,7 +247,10 @@ class ImageRelayServer(SocketOwner):
             if stream is None or stream.cnt0 == 0 or \
                     (source.generation, stream.cnt0) == credit.last_frame:
                 continue
-            cnt0, message = source.message()
+            try:
+                cnt0, message = source.message()
+            except StreamError:     # a writer killed mid-frame: this stream only, not the relay
+                continue
             if self._send(client, message):
                 credit.pending = False
                 credit.last_frame = (source.generation, cnt0)

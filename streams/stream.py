@@ -229,6 +229,9 @@ class Keywords(MutableMapping):
         if isinstance(value, (bool, np.bool_)) or not isinstance(
                 value, (int, float, str, np.integer, np.floating)):
             raise TypeError(f"keyword {name!r}: value {value!r} is not an int, float or str")
+        if isinstance(value, (int, np.integer)) and not -2**63 <= int(value) < 2**63:
+            raise ValueError(f"keyword {name!r}: integer {value!r} does not fit an 'L' keyword "
+                             "(int64)")
         if isinstance(value, str) and len(value.encode()) > layout.KEYWORD_STRING_MAX:
             raise ValueError(f"keyword {name!r}: string {value!r} is longer than "
                              f"{layout.KEYWORD_STRING_MAX} bytes")
@@ -447,6 +450,14 @@ class Stream:
         """Inode recorded in the header (the mapped file's inode when the header has none)."""
         return self._hdr.inode or self._file_inode
 
+    def replaced(self) -> bool:
+        """True when the file at this stream's path is no longer the one mapped (its writer
+        re-created it). Compared with the mapped file's own device and inode, not the header's
+        inode field, which a copied or restored file carries over. FileNotFoundError when the
+        path is gone."""
+        st = os.stat(self.path)
+        return (st.st_ino, st.st_dev) != (self._file_inode, self._dev)
+
     @property
     def header(self) -> layout.Header:
         """The live header structure (read-only use)."""
@@ -530,13 +541,16 @@ class Stream:
         """A reader with its own semaphore slot, starting at the current frame."""
         return Reader(self.path)
 
-    def latest(self, out: np.ndarray | None = None) -> tuple[np.ndarray, FrameInfo]:
-        """The newest frame (a copy) and its metadata, without waiting."""
+    def latest(self, out: np.ndarray | None = None,
+               timeout: float = 1.0) -> tuple[np.ndarray, FrameInfo]:
+        """The newest frame (a copy) and its metadata, without waiting for a new one.
+        StreamError when the write flag stays set for ``timeout`` s (a writer killed
+        mid-frame)."""
         out = _output_buffer(self, out)
-        got = self._copy_current(out, time.monotonic() + 1.0)
+        got = self._copy_current(out, time.monotonic() + timeout)
         if got is None:
             raise StreamError(f"stream '{self.name}': the writer has held the write flag for "
-                              "over 1 s (a writer killed mid-frame?)")
+                              f"over {timeout:g} s (a writer killed mid-frame?)")
         return out, got
 
     def _head(self):
@@ -722,13 +736,16 @@ class Reader:
     def _start_at_current(self):
         s = self._stream
         self._skip_margin = 0
+        self._last_cnt0 = s.cnt0
         if s.ring:
-            head = None
-            while head is None:
+            deadline = time.monotonic() + 1.0
+            head = s._head()
+            while head is None and time.monotonic() < deadline:
                 head = s._head()
+            if head is None:   # a writer killed mid-frame left the write flag set: its position
+                head = (s._hQ[_CBCYCLE] * s.ring + s._hI[_CBINDEX], s.cnt0)
             self._next = head[0] + 1
-        else:
-            self._last_cnt0 = s.cnt0
+            self._last_cnt0 = head[1]
 
     def _claim_slot(self):
         s = self._stream
@@ -896,22 +913,15 @@ class Reader:
         """The next frame if the writer has made it, else None (records the cnt0 seen)."""
         s = self._stream
         if not s.ring:
-            info = s._copy_current(out, time.monotonic())
-            if info is None:
-                return None
-            self._seen_cnt0 = info.cnt0
-            if info.cnt0 == self._last_cnt0:
-                return None
-            if info.cnt0 > self._last_cnt0 + 1:
-                self._note_lost(info.cnt0 - self._last_cnt0 - 1)
-            self._last_cnt0 = info.cnt0
-            return info
+            return self._read_main(out)
         while True:
             head = s._head()
             if head is None:
                 return None
             self._seen_cnt0 = head[1]
             if head[0] < self._next:
+                if head[1] > self._last_cnt0:   # cnt0 moved, the ring did not: a writer that
+                    return self._read_main(out)  # bumps cnt0 without UpdateIm (older milk code)
                 return None
             if head[0] - self._next >= s.ring:
                 oldest = head[0] - s.ring + 1 + self._skip_margin
@@ -921,8 +931,23 @@ class Reader:
             if info is not None:
                 self._next += 1
                 self._skip_margin = 0
+                self._last_cnt0 = info.cnt0
                 return info
             self._skip_margin = min(self._skip_margin + 1, s.ring - 1)
+
+    def _read_main(self, out: np.ndarray) -> FrameInfo | None:
+        """The main buffer's frame when its cnt0 is not the last one returned (frames lost in
+        between counted from cnt0), else None (records the cnt0 seen)."""
+        info = self._stream._copy_current(out, time.monotonic())
+        if info is None:
+            return None
+        self._seen_cnt0 = info.cnt0
+        if info.cnt0 == self._last_cnt0:
+            return None
+        if info.cnt0 > self._last_cnt0 + 1:
+            self._note_lost(info.cnt0 - self._last_cnt0 - 1)
+        self._last_cnt0 = info.cnt0
+        return info
 
     def _note_lost(self, n: int):
         self._pending_lost += n
@@ -937,12 +962,11 @@ class Reader:
         """Follow a re-created stream (new inode) now; True when relinked. ``read`` does this on
         its own at each timeout; a process that holds a reader it is not reading from (waiting
         on another input) calls it to release a stale file."""
-        try:
-            inode = os.stat(self._path).st_ino
-        except FileNotFoundError:
-            return False
         old = self._stream
-        if inode == old.inode:
+        try:
+            if not old.replaced():
+                return False
+        except FileNotFoundError:
             return False
         try:
             new = Stream.open_path(self._path)
@@ -959,9 +983,7 @@ class Reader:
         self._claim_slot()
         self._skip_margin = 0
         self._forget_cadence()
-        if new.ring:
-            self._next = 1
-        else:
-            self._last_cnt0 = 0
+        self._next = 1
+        self._last_cnt0 = 0
         self._relinked = True
         return True

@@ -166,6 +166,72 @@ def test_stuck_write_flag_is_never_returned(shm):
     s.close()
 
 
+def test_a_reader_made_while_the_write_flag_is_stuck_does_not_hang(shm):
+    """A writer killed mid-frame leaves the flag set: a new reader starts at its ring position
+    within a second (it used to spin for ever) and times out honestly."""
+    s = Stream.create("stuck", shape=(4,), ring=4)
+    s.write(np.ones(4, np.float32))
+    s.header.write = 1
+    t0 = time.monotonic()
+    r = s.reader()
+    assert time.monotonic() - t0 < 2.0
+    with pytest.raises(TimeoutError):
+        r.read(timeout=0.2)
+    with pytest.raises(StreamError, match="write flag for over 0.001 s"):
+        s.latest(timeout=0.001)
+    s.header.write = 0
+    s.write(np.full(4, 2, np.float32))
+    assert r.read(0.5)[1].cnt0 == 2
+    r.close()
+    s.close()
+
+
+def test_a_ring_reader_sees_a_writer_that_bypasses_the_ring(shm):
+    """Older milk code writes the main buffer, bumps cnt0 and posts, without UpdateIm's ring
+    update: a reader of a ring stream takes those frames from the main buffer (it went mute)."""
+    s = Stream.create("bypass", shape=(4,), ring=8)
+    r = s.reader()
+    s.write(np.ones(4, np.float32))
+    assert r.read(0.5)[1].cnt0 == 1
+    for value in (2, 3, 4):
+        s._data[...] = value                      # what such a writer does
+        s.header.cnt0 += 1
+        for sem in s._sems:
+            sem.post()
+        got, info = r.read(0.5)
+        assert info.cnt0 == value and np.all(got == value)
+    s._data[...] = 9
+    s.header.cnt0 += 2                            # one frame skipped by the writer
+    assert r.read(0.5)[1].lost == 1
+    s.write(np.full(4, 12, np.float32))           # the ring path again
+    got, info = r.read(0.5)
+    assert info.cnt0 == 7 and info.lost == 0 and np.all(got == 12)
+    r.close()
+    s.close()
+
+
+def test_a_copied_stream_file_is_not_taken_for_a_recreated_one(shm):
+    """A copy (a restored backup) carries the original's header inode: compared with the mapped
+    file's own inode it is not 're-created', so a reader does not relink and re-deliver its
+    frames at every timeout."""
+    import shutil
+    original = Stream.create("orig", shape=(4,), ring=4)
+    shutil.copyfile(original.path, stream_path("copy"))
+    copy = Stream.open("copy")
+    assert copy.header.inode == original.inode and not copy.replaced()
+    r = copy.reader()
+    copy.write(np.ones(4, np.float32))
+    assert r.read(0.5)[1].cnt0 == 1
+    with pytest.raises(TimeoutError):
+        r.read(timeout=0.1)
+    assert not r.relink_if_recreated()
+    Stream.create("copy", shape=(4,), ring=4)     # now re-created for real
+    assert copy.replaced() and r.relink_if_recreated()
+    r.close()
+    for stream in (copy, original):
+        stream.close()
+
+
 def test_keyword_counts_follow_imagestreamio(shm):
     """A keyword write bumps cnt once, as ImageStreamIO documents, so a milk writer leaves it odd
     as often as even: a read of an odd cnt returns at once (it once spun on it for ever); a slot
@@ -233,6 +299,11 @@ def test_keywords(shm):
         s.keywords["FILTER"] = "a string that is too long"
     with pytest.raises(TypeError):
         s.keywords["BAD"] = [1]
+    for too_big in (2**64 + 5, np.uint64(2**63 + 1), -2**63 - 1):   # wrapped silently before
+        with pytest.raises(ValueError, match="does not fit an 'L' keyword"):
+            s.keywords["NFRAME"] = too_big
+    s.keywords["NFRAME"] = -2**63
+    assert other.keywords["NFRAME"] == -2**63
     del s.keywords["NFRAME"]
     assert "NFRAME" not in other.keywords
     with pytest.raises(KeyError, match="NFRAME"):

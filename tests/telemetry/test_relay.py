@@ -160,3 +160,23 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="stream name"):
         RelayClient("tcp://127.0.0.1:1", "")
     assert HANGUP == b"\0"
+
+
+def test_a_stream_left_mid_write_does_not_stop_the_relay_of_the_others(relay):
+    """A writer killed mid-frame holds 'cam''s write flag: 'vec' is still served (the whole
+    server used to die), and 'cam' again once a writer finishes a frame."""
+    server, cam, vec, _ = relay
+    cam.write(np.ones((48, 50), np.float32))
+    cam_client, vec_client = RelayClient(server.address, "cam"), RelayClient(server.address, "vec")
+    assert cam_client.get(2.0)[0]["cnt0"] == 1
+    cam.header.write = 1
+    cam.header.cnt0 += 1
+    assert cam_client.get(0.3) is None
+    vec.write(np.arange(7, dtype=np.uint16))
+    assert vec_client.get(2.0)[0]["cnt0"] == 1
+    cam.header.write = 0
+    cam.write(np.full((48, 50), 3, np.float32))
+    header, got = cam_client.get(2.0)
+    assert header["cnt0"] == 3 and np.all(got == 3)
+    cam_client.close()
+    vec_client.close()
