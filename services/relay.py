@@ -307,8 +307,14 @@ class RelayClient(SocketOwner):
     def get(self, timeout: float = 1.0) -> tuple[dict, np.ndarray] | None:
         """The next frame as (header dict, array), or None on timeout or hang-up.
 
-        Raises RelayError when the server refuses the stream or sends a malformed frame.
+        A frame that answered an earlier request after its ``get`` had timed out is dropped,
+        not returned now: it may be long stale. Raises RelayError when the server refuses the
+        stream or sends a malformed frame.
         """
+        while self._socket.poll(0):
+            if self._socket.recv() == HANGUP:        # queued while no get was waiting
+                self.hung_up = True
+                return None
         self._socket.send(self.name.encode())
         if not self._socket.poll(int(timeout * 1000)):
             return None

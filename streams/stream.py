@@ -751,6 +751,9 @@ class Reader:
         s = self._stream
         me = os.getpid()
         pids = s._read_pid
+        if not len(pids):
+            raise NoFreeSemaphoreError(f"stream '{s.name}' has no semaphores (made with 0): a "
+                                       "reader waits on one of its own; poll latest() instead")
         with s._slot_lock():
             for i in range(len(pids)):
                 pid = int(pids[i])

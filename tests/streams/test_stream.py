@@ -329,6 +329,13 @@ def test_slots_are_never_shared_and_released(shm):
     s.close()
 
 
+def test_a_stream_without_semaphores_says_so(shm):
+    s = Stream.create("nosem", shape=(4,), semaphores=0)
+    with pytest.raises(NoFreeSemaphoreError, match="has no semaphores"):
+        s.reader()
+    s.close()
+
+
 def test_dead_pid_slot_is_reclaimed(shm):
     s = Stream.create("dead", shape=(2,), semaphores=1)
     pid = os.fork()

@@ -180,3 +180,17 @@ def test_a_stream_left_mid_write_does_not_stop_the_relay_of_the_others(relay):
     assert header["cnt0"] == 3 and np.all(got == 3)
     cam_client.close()
     vec_client.close()
+
+
+def test_a_frame_that_came_after_a_timeout_is_not_returned_later(relay):
+    """get() timed out; the server answered that request with the next frame meanwhile. The next
+    get() must not return that queued, by now stale frame but the current one."""
+    server, cam, _, _ = relay
+    client = RelayClient(server.address, "cam")
+    assert client.get(0.05) is None
+    cam.write(np.ones((48, 50), np.float32))            # answers the request that timed out
+    time.sleep(0.3)
+    cam.write(np.full((48, 50), 2, np.float32))
+    header, got = client.get(2.0)
+    assert header["cnt0"] == 2 and np.all(got == 2)
+    client.close()
