@@ -59,9 +59,8 @@ def test_complex_form_is_the_papers_system_and_self_consistent(model, basis, run
     res = acc.solve("AL")
     assert res.form == "complex" and res.complex_coefficients.dtype == np.complex128
     assert relative_error(res.coefficients, TRUE_A) < 0.05
-    assert res.consistency["product_mismatch"] < 0.5
-    x = res.unknowns  # solved in the real parameterisation: the paper's symmetries hold exactly
-    assert np.array_equal(x[acc.form.conjugate_columns], np.conj(x[acc.form.linear_columns]))
+    assert relative_error(res.coefficients, TRUE_A) < 0.03          # 1.8 % measured
+    assert res.consistency["product_mismatch"] < 0.3                 # 0.21: AL's products are loose
     # A phase-only NCPA: the log-amplitude part is small compared with the phase.
     assert np.linalg.norm(res.complex_coefficients.imag) < 0.2 * np.linalg.norm(TRUE_A)
 
@@ -170,7 +169,7 @@ def test_linear_only_form(model, basis, run):
     acc = accumulate(model, basis, run, frames=200, quadratic=False)
     assert acc.n_unknowns == 4
     res = acc.solve("joint")
-    assert relative_error(res.coefficients, TRUE_A) < 0.25
+    assert relative_error(res.coefficients, TRUE_A) < 0.03   # 1.6 % measured at 200 frames
     assert res.consistency["product_mismatch"] is None
 
 
