@@ -7,8 +7,8 @@ star gives ~2.4x fewer photons per frame in H: 93.3 photons cm^-2 s^-1 A^-1 over
 paper's 1e10 photons/ms/m^2 is I = -7.9. Detector 'full': Poisson photons + 1 e- rms read noise,
 uint16 counts. The RTFA loop of the rtfa case (no planet), with and without photon-noise weighting.
 
-The loops use the joint solve: AL averages per-pixel solves of 1 + K + K(K+1)/2 = 120 unknowns
-from T_c = 150 noisy frames, and with photon noise its loop diverges (one AL run, I = 5, is kept
+The loops use the joint solve: AL averages per-pixel solves of K + K(K+1)/2 = 119 unknowns
+(the RTFA: no planet column) from T_c = 150 noisy frames, and with photon noise its loop diverges (one AL run, I = 5, is kept
 as the evidence).
 """
 
@@ -78,7 +78,7 @@ def summarize(params, results, folder):
                 " / ".join(fmt(r) for r in v["variance_reduction"].values()), "— (beyond the paper)")
             for label, v in table.items()]
     notes = (f"Loops by the {params['method']} solve; the AL run shows why (a reduction < 1: the loop diverges). "
-             "Weighting: photon-noise weights 1 / max(I_model, 1), iteratively reweighted.")
+             "Weighting: photon-noise weights 1 / max(I_model, I_obs / 2, 1), iteratively reweighted.")
     return Outcome(summary, rows, files, notes)
 
 
