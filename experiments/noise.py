@@ -8,8 +8,8 @@ paper's 1e10 photons/ms/m^2 is I = -7.9. Detector 'full': Poisson photons + 1 e-
 uint16 counts. The RTFA loop of the rtfa case (no planet), with and without photon-noise weighting.
 
 The loops use the joint solve: AL averages per-pixel solves of K + K(K+1)/2 = 119 unknowns
-(the RTFA: no planet column) from T_c = 150 noisy frames, and with photon noise its loop diverges (one AL run, I = 5, is kept
-as the evidence).
+(the RTFA: no planet column) from T_c = 150 noisy frames, and with photon noise its loop
+diverges (one AL run, I = 5, is kept as the evidence).
 """
 
 from __future__ import annotations
