@@ -34,7 +34,7 @@ CONTROL_ZERNIKES = (43, 44, 45, 46)
 
 
 def zernike_block(count: int) -> tuple[int, ...]:
-    """``count`` consecutive Noll indices centred on Z43-Z46 (4: Z43-46, 13: Z38-50, 21: Z34-54).
+    """``count`` consecutive Noll indices centred on Z43-Z46 (4: Z43-46, 13: Z39-51, 21: Z35-55).
 
     The convergence sweep's search bases: each contains the control NCPA, and the 21-mode basis
     contains the 15-mode NCPA Z36-Z50.

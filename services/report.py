@@ -72,6 +72,7 @@ def summarise(config, dm_history, statuses: dict, elapsed_s: float, frames: int,
         "unpaired_frames": worker.get("unpaired"),
         "paired_frames": worker.get("paired"),
         "rejected_frames": worker.get("rejected"),
+        "discarded_frames": worker.get("discarded"),   # taken while a solve or a DM update ran
         "updates": worker.get("updates"),
         "rate_hz": wfs.get("rate_hz"),
         "late_frames": wfs.get("late"),
@@ -131,7 +132,7 @@ def _plots(out_dir, config, summary, dm_history, camera_frames) -> list[str]:
     ax.set_xlabel("frame")
     ax.set_ylabel("residual NCPA variance (rad²)")
     ax.set_title(f"{config.algorithm.model} {config.algorithm.method}: "
-                 f"{summary['variance_reduction']:.3g}x reduction")
+                 f"{format_value(summary['variance_reduction'])}x reduction")
     ax.grid(True, which="both", alpha=0.3)
     paths.append(_save(fig, out_dir, "residual_variance.png"))
 
@@ -155,11 +156,12 @@ def _save(fig, out_dir: str, name: str) -> str:
 
 
 def _markdown(out_dir: str, summary: dict, images: list[str]) -> str:
-    keys = ("frames", "dropped_frames", "unpaired_frames", "rejected_frames", "updates",
+    keys = ("frames", "dropped_frames", "unpaired_frames", "rejected_frames", "discarded_frames",
+            "updates",
             "rate_hz", "elapsed_s", "ncpa_variance_initial", "ncpa_variance_final",
             "variance_reduction", "ncpa_pv_initial", "ncpa_pv_final", "worker_latency_p50_us",
             "worker_latency_p99_us")
-    rows = "\n".join(f"| {k} | {_fmt(summary.get(k))} |" for k in keys)
+    rows = "\n".join(f"| {k} | {format_value(summary.get(k))} |" for k in keys)
     cfg = summary["config"]
     text = (f"# rtfa run report\n\n{cfg['model']} loop, {cfg['method']} solve, "
             f"T_c = {cfg['batch_frames']}, g = {cfg['gain']}, K = {cfg['search_modes']} search "
@@ -173,7 +175,7 @@ def _markdown(out_dir: str, summary: dict, images: list[str]) -> str:
     return path
 
 
-def _fmt(value) -> str:
+def format_value(value) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
     return "-" if value is None else str(value)

@@ -20,7 +20,7 @@ from streams import Stream
 
 from .base import read_status, run_dir_of, writable_tmpfs
 from .config import PROGRESS_KEYWORD, channel_name, load
-from .report import summarise, write_report
+from .report import format_value, summarise, write_report
 from .supervisor import Supervisor
 
 STALL_TIMEOUT_S = 60.0
@@ -122,7 +122,7 @@ def run_job(config_path, overrides, frames: int, out_dir: str, quiet: bool = Fal
         say(f"rtfa run: {summary['frames']} frames at {summary['rate_hz'] or 0:.0f} Hz, "
             f"{summary['updates']} updates, dropped {summary['dropped_frames']}, unpaired "
             f"{summary['unpaired_frames']}; NCPA variance {summary['ncpa_variance_initial']:.3g} "
-            f"-> {summary['ncpa_variance_final']:.3g} rad² ({summary['variance_reduction']:.3g}x)"
+            f"-> {summary['ncpa_variance_final']:.3g} rad² ({format_value(summary['variance_reduction'])}x)"
             f"; report in {out_dir}/")
         return 0
     except KeyboardInterrupt:

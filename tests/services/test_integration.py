@@ -152,3 +152,18 @@ def test_nan_frame_rejected_dm_always_finite_and_state_survives_sigterm(deployme
     assert restored["loop_state"] == "open"      # a restarted loop starts open
     np.testing.assert_allclose(Stream.open("dm00disp04").latest()[0], command, rtol=1e-6,
                                atol=1e-15)
+
+
+@pytest.mark.timeout(120)
+def test_rtfa_run_without_ncpa_reports_no_reduction_instead_of_crashing(tmp_path):
+    """Final variance 0 (no NCPA on the bench): the reduction is undefined ('-'), not a
+    TypeError that lost the report."""
+    out = tmp_path / "report"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "run", "--frames", "60", "--out",
+                           str(out), "--set", "ncpa.zernike=[]", "--set", "ncpa.fourier=[]"],
+                          capture_output=True, text=True, timeout=110, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ncpa_variance_final"] == 0 and summary["variance_reduction"] is None
+    assert "| variance_reduction | - |" in (out / "report.md").read_text()
+    assert "(-x)" in proc.stdout
