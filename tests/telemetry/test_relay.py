@@ -174,8 +174,7 @@ def test_a_stream_left_mid_write_does_not_stop_the_relay_of_the_others(relay):
     assert cam_client.get(0.3) is None
     vec.write(np.arange(7, dtype=np.uint16))
     assert vec_client.get(2.0)[0]["cnt0"] == 1
-    cam.header.write = 0
-    cam.write(np.full((48, 50), 3, np.float32))
+    cam.write(np.full((48, 50), 3, np.float32))   # a new writer's frame (it clears the flag)
     header, got = cam_client.get(2.0)
     assert header["cnt0"] == 3 and np.all(got == 3)
     cam_client.close()
