@@ -128,6 +128,16 @@ def test_more_search_functions_converge_more_slowly(quick_all):
     assert many["variance"][1] > 10 * few["variance"][1]
 
 
+def test_al_removes_the_ncpa_fast_at_high_strehl(quick_all):
+    """Paper Fig. 2: at high Strehl AL converges fast. (Its other claim, PL unreliable there, is
+    not asserted: the quick runs' PL floor at S = 0.95 is below AL's; see docs/reproduction.md.)"""
+    runs = {c["label"]: c for c in quick_all[2]["convergence"]["sweeps"]["strehl"]}
+    high = runs["S=0.95"]
+    assert high["mean_strehl"] == pytest.approx(0.95, abs=0.02)
+    assert high["methods"]["AL"]["removed_99_at"] <= 50
+    assert high["methods"]["AL"]["converged_at"] is not None
+
+
 def test_ncpa_scale_100_breaks_the_small_aberration_model(quick_all):
     scales = {c["label"]: c for c in quick_all[2]["convergence"]["sweeps"]["scale"]}
     small, large = scales["scale 1"], scales["scale 100"]
