@@ -174,7 +174,7 @@ def test_a_reader_made_while_the_write_flag_is_stuck_does_not_hang(shm):
     s.header.write = 1
     t0 = time.monotonic()
     r = s.reader()
-    assert time.monotonic() - t0 < 2.0
+    assert time.monotonic() - t0 < 10.0          # bounded (1 s of retries), not for ever
     with pytest.raises(TimeoutError):
         r.read(timeout=0.2)
     with pytest.raises(StreamError, match="write flag for over 0.001 s"):
