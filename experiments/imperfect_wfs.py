@@ -1,9 +1,11 @@
 """imperfect-wfs (paper Fig. 6): the RTFA fed a Gaussian-blurred (low-order) phi_r.
 
 The rtfa case without a planet, with the WFS reporting a pupil-normalised Gaussian blur of phi_r
-(``WFSConfig(model="gaussian", kernel_width)``, the paper's Sec. 3.3). Two closed loops (ideal
-and blurred WFS) give the exposures to convergence (the rule of
-:func:`experiments.metrics.reduction_point`), and one open-loop estimate with the blurred
+(``WFSConfig(model="gaussian", kernel_width)``, the paper's Sec. 3.3). Closed loops with the
+ideal and the blurred WFS give the exposures to convergence (the rule of
+:func:`experiments.metrics.reduction_point`); the blurred loop runs at ``seeds`` bench seeds and
+the median is reported (its floor sits near the 99% threshold, so one seed's number is
+luck: 4350 / 5100 / 6000 exposures at seeds 0 / 1 / 2). One open-loop estimate with the blurred
 WFS (DM flat, so the true coefficients are known) gives the scale factor and the ratio
 correlation of the coefficients.
 
@@ -28,8 +30,9 @@ from experiments.setups import COSINE_MODE
 from experiments.tasks import run_closed_loop, run_estimate_curve
 from simulators import WFSConfig, ncpa_preset
 
-FULL = {**RTFA_FULL, "frames": 100 + 40 * 150, "kernel_width": 0.3, "open_loop_frames": 600, "method": "joint"}
-QUICK = {**FULL, "frames": 20 + 10 * 150, "start": 20, "open_loop_frames": 450}
+FULL = {**RTFA_FULL, "frames": 100 + 40 * 150, "kernel_width": 0.3, "open_loop_frames": 600, "method": "joint",
+        "seeds": 3}
+QUICK = {**FULL, "frames": 20 + 10 * 150, "start": 20, "open_loop_frames": 450, "seeds": 1}
 PAPER = {"slowdown": "29x (4400 exposures)", "scale_factor": "≠ 1 (overall scale error)",
          "ratio_correlation": "relative values right"}
 
@@ -39,8 +42,9 @@ def _wfs(params):
 
 
 def plan(params, seed):
-    loops = [Task(run_closed_loop, loop_kwargs(params, seed, wfs=wfs), params["frames"], f"imperfect-wfs-{name}")
-             for name, wfs in (("ideal", None), ("gaussian", _wfs(params)))]
+    loops = [Task(run_closed_loop, loop_kwargs(params, seed), params["frames"], "imperfect-wfs-ideal"),
+             *(Task(run_closed_loop, loop_kwargs(params, seed + i, wfs=_wfs(params)), params["frames"],
+                    f"imperfect-wfs-gaussian-{i}") for i in range(params["seeds"]))]
     frames = params["open_loop_frames"]
     estimate = Task(run_estimate_curve,
                     dict(seed=seed, strehl=params["strehl"], ncpa=ncpa_preset("bart"), zernikes=RTFA_ZERNIKES,
@@ -51,11 +55,17 @@ def plan(params, seed):
 
 
 def summarize(params, results, folder):
-    ideal, blurred, estimate = results
+    ideal, *blurred_runs, estimate = results
+    blurred = blurred_runs[0]                 # the master seed's: figures, floor, history
     reduction = REDUCTION_FACTOR
     loops = {"ideal": ideal, "imperfect": blurred}
-    converged = {name: reduction_point(run["exposures"], run["variance"], run["variance_initial"], reduction)
-                 for name, run in loops.items()}
+
+    def converged_at(run):
+        return reduction_point(run["exposures"], run["variance"], run["variance_initial"], reduction)
+
+    by_seed = [converged_at(run) for run in blurred_runs]
+    middle = float(np.median([np.inf if c is None else c for c in by_seed]))
+    converged = {"ideal": converged_at(ideal), "imperfect": None if np.isinf(middle) else middle}
     floors = {name: convergence_point(run["exposures"], run["variance"])[1] for name, run in loops.items()}
     true = np.asarray(estimate["true_coefficients"])
     coefficients = {m: np.asarray(c) for m, c in estimate["coefficients"].items()}
@@ -64,7 +74,8 @@ def summarize(params, results, folder):
     slowdown = (converged["imperfect"] / converged["ideal"]
                 if converged["ideal"] and converged["imperfect"] else None)
     summary = {"convergence_exposures_ideal": converged["ideal"],
-               "convergence_exposures_imperfect": converged["imperfect"], "slowdown": slowdown,
+               "convergence_exposures_imperfect": converged["imperfect"],
+               "convergence_exposures_imperfect_by_seed": by_seed, "slowdown": slowdown,
                "scale_factor": scale_factor(chosen, true), "ratio_correlation": ratio_correlation(chosen, true),
                "method": method, "convergence_reduction": reduction, "floor": floors,
                "scale_factor_by_method": {m: scale_factor(c, true) for m, c in coefficients.items()},
@@ -80,7 +91,9 @@ def summarize(params, results, folder):
                       {"true": true, **{f"{m} (Gaussian WFS)": c for m, c in coefficients.items()}}, "coefficient (rad)")
     axes[0, 0].tick_params(axis="x", labelsize="x-small", rotation=60)
     files.append(figures.save(figure, folder / "imperfect_wfs_coefficients.png"))
-    rows = [Row("exposures to convergence, ideal / Gaussian WFS",
+    seeds = "" if len(by_seed) == 1 else (f" (median of {len(by_seed)} seeds: "
+                                          f"{', '.join(fmt(c) for c in by_seed)})")
+    rows = [Row(f"exposures to convergence, ideal / Gaussian WFS{seeds}",
                 f"{fmt(converged['ideal'])} / {fmt(converged['imperfect'])}", "~150 / 4400"),
             Row("slowdown", fmt(slowdown), PAPER["slowdown"]),
             *(Row(f"{key.replace('_', ' ')} ({m}{', the loops' if m == method else ''})",
