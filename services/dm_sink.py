@@ -149,8 +149,9 @@ class DMSink(Service):
             except (FileNotFoundError, StreamFormatError):
                 continue
             if new.shape != self.shape or new.dtype != np.float32:
-                self._refuse(i, f"re-created with shape {new.shape} dtype {new.dtype}, expected "
-                                f"{self.shape} float32", f"shape {new.inode}")
+                if self._refusals[i] != f"shape {new.inode}":   # once per file, not per check
+                    self._refuse(i, f"re-created with shape {new.shape} dtype {new.dtype}, "
+                                    f"expected {self.shape} float32", f"shape {new.inode}")
                 new.close()
                 continue
             s.close()

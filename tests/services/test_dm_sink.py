@@ -62,8 +62,9 @@ def test_recreated_channel_with_wrong_shape_is_refused(sink):
     ch.write(np.full((64, 64), 1e-8, np.float32))
     sink.step()
     Stream.create("dm00disp06", (32, 32), "float32").write(np.ones((32, 32), np.float32))
-    sink._next_inode_check = 0
-    sink.step()
+    for _ in range(3):                           # checked again and again: refused once
+        sink._next_inode_check = 0
+        sink.step()
     assert sink.refused == 1
     np.testing.assert_allclose(combined(sink), 1e-8)
 
