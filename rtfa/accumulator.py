@@ -30,16 +30,19 @@ def _check_real_map(name: str, value, shape) -> np.ndarray:
     return arr
 
 
-def _check_operating_point(value, n_modes: int) -> np.ndarray:
+def _check_operating_point(value, n_modes: int, form: str) -> np.ndarray:
+    """(K,) a_0: real rad, or complex for the complex form (Im a_0 = -log-amplitude)."""
     if value is None:
         return np.zeros(n_modes)
     arr = np.asarray(value)
-    if arr.shape != (n_modes,) or arr.dtype.kind not in "fiu":  # the real-number test of _check_real_map
-        raise ValueError(f"operating_point must be ({n_modes},) real coefficients in rad (one per basis mode), "
-                         f"got shape {arr.shape} dtype {arr.dtype}")
+    kinds = "fiuc" if form == "complex" else "fiu"   # the real-number test of _check_real_map
+    if arr.shape != (n_modes,) or arr.dtype.kind not in kinds:
+        what = "real or complex" if form == "complex" else "real"
+        raise ValueError(f"operating_point must be ({n_modes},) {what} coefficients in rad (one per basis "
+                         f"mode; complex only with form='complex'), got shape {arr.shape} dtype {arr.dtype}")
     if not np.all(np.isfinite(arr)):
         raise ValueError("operating_point holds non-finite coefficients")
-    return arr.astype(np.float64)
+    return arr.astype(np.complex128 if arr.dtype.kind == "c" else np.float64)
 
 
 class Snapshot:
@@ -118,7 +121,7 @@ def _solve(source, fields, y, model_intensity, method: str, pixel, normals=None)
         condition_number=cond,
         residual_rms=residual,
         consistency=_consistency(form, x),
-        pixel_coefficients=None if method == "joint" else np.real(x_pix[:, form.linear_columns]) + point,
+        pixel_coefficients=None if method == "joint" else np.real(x_pix[:, form.linear_columns] + point),
         underdetermined=under,
         unknowns=x_pix if method == "PL" else x,
         **complex_kw,
@@ -140,8 +143,9 @@ class Accumulator:
     weighting : photon-noise weights 1 / max(I_model, I_observed / 2, 1) (iteratively reweighted
         at solve time; see rtfa.solvers).
     max_frames : capacity; ``add`` raises once full (solve, then ``reset``).
-    operating_point : (K,) real coefficients a_0 (rad) of a prior NCPA estimate about which the
-        model is linearised: every field, the planet's included, carries exp(i sum_k a_0k psi_k),
+    operating_point : (K,) coefficients a_0 (rad) of a prior NCPA estimate about which the
+        model is linearised (real; complex with form="complex", Im a_0 the -log-amplitude, which
+        ``estimate(relinearize=)`` passes on in that form): every field, the planet's included, carries exp(i sum_k a_0k psi_k),
         the unknowns are the increments a - a_0, and the results report a_0 + increment. The
         model's truncation error then scales with |a - a_0| instead of |a| (the offline
         equivalent of what the closed loop does through the DM). None: a_0 = 0, the paper's model.
@@ -159,7 +163,7 @@ class Accumulator:
         self.basis = model.check_basis(basis)
         if int(max_frames) != max_frames or max_frames < 1:
             raise ValueError(f"max_frames must be a positive integer, got {max_frames!r}")
-        self.operating_point = _check_operating_point(operating_point, len(self.basis))
+        self.operating_point = _check_operating_point(operating_point, len(self.basis), form)
         self.planet = None if planet is None else tuple(float(v) for v in planet)
         self.form = RegressionForm(len(self.basis), form, self.planet is not None, quadratic, second_order)
         tilt = None if self.planet is None else model.planet_tilt(self.planet)
@@ -271,5 +275,5 @@ def estimate(model: InstrumentModel, basis, wfs_phases, frames, method: str = "j
         for phase, frame in zip(wfs_phases, frames):
             acc.add(phase, frame)
         result = acc.solve(method)
-        point = result.coefficients
+        point = result.coefficients if result.complex_coefficients is None else result.complex_coefficients
     return result

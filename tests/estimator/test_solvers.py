@@ -153,6 +153,23 @@ def test_complex_least_squares_is_conjugate_symmetric_and_is_what_the_real_solve
     np.testing.assert_allclose(x_pix, reference, rtol=0, atol=1e-5 * np.abs(reference).max())
 
 
+def test_relinearizing_the_complex_form_recovers_the_amplitude_too(bench, basis, model):
+    """A phase and amplitude NCPA (complex a): each relinearisation of the complex form starts
+    from the complex estimate (the amplitude included), so the truncation error falls for both
+    parts: 2.4 % -> 1e-5 for Im a in one pass (it used to restart from Re a alone)."""
+    residuals = bench.residual_phases(300)
+    truth = TRUE_A + 1j * np.array([0.02, -0.01, 0.0, 0.015])          # Im a = -log-amplitude
+    images = bench.frames(residuals, np.tensordot(truth, basis, axes=1))
+    one = rtfa.estimate(model, basis, residuals, images, method="joint", form="complex")
+    again = rtfa.estimate(model, basis, residuals, images, method="joint", form="complex",
+                          relinearize=1)
+    assert relative_error(one.complex_coefficients.imag, truth.imag) > 0.01
+    assert relative_error(again.complex_coefficients.imag, truth.imag) < 1e-4
+    assert relative_error(again.coefficients, truth.real) < 1e-4
+    with pytest.raises(ValueError, match="complex only with form='complex'"):
+        rtfa.Accumulator(model, basis, operating_point=truth)
+
+
 def test_log_amplitude_sign(bench, basis, model):
     """A pure amplitude aberration P e^{chi}: the complex form returns Im(a) = -chi."""
     residuals = bench.residual_phases(150)
