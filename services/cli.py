@@ -24,7 +24,7 @@ from streams.cli import add_stream_commands
 from .base import State, lock_holder, read_status, run_dir_of, run_service
 from .config import ConfigError, dump, load
 from .ops_cli import add_commands as add_operator_commands
-from .supervisor import SERVICES, service_class
+from .supervisor import SERVICES, published_ready, service_class
 
 
 def _config_options(parser: argparse.ArgumentParser) -> None:
@@ -66,10 +66,7 @@ def cmd_status(args) -> int:
     config = _load(args)
     run_dir = run_dir_of(config)
     if args.ready:
-        status = read_status(run_dir, args.ready) or {}
-        pid = lock_holder(run_dir, args.ready)
-        ready = pid is not None and status.get("pid") == pid and status.get("state") in (
-            State.READY, State.OPERATING)
+        ready = published_ready(read_status(run_dir, args.ready), lock_holder(run_dir, args.ready))
         return 0 if ready else 1
     names = ["supervisor", *config.supervisor.services]
     rows = {}

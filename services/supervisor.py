@@ -21,6 +21,7 @@ SERVICES = {"sim-wfs": "services.sim_wfs:SimWFS", "sim-camera": "services.sim_ca
             "dm-sink": "services.dm_sink:DMSink", "rtfa-worker": "services.worker:Worker"}
 """Service name -> "module:Class"; ``python -m <module>`` runs it."""
 READY_STATES = (State.READY, State.OPERATING)
+HANG_CHECK_S = 1.0        # how often the children's status files are looked at for a hang
 STOP_GRACE_S = 3.0
 HEALTHY_AFTER_S = 30.0
 PR_SET_PDEATHSIG = 1
@@ -33,6 +34,12 @@ def _stop_with_parent(parent: int) -> None:
     _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     if os.getppid() != parent:
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+def published_ready(status: dict | None, pid: int | None) -> bool:
+    """True when a status file shows process ``pid`` READY or OPERATING."""
+    return bool(status) and pid is not None and status.get("pid") == pid and \
+        status.get("state") in READY_STATES
 
 
 def service_command(name: str, config_path: str | None, overrides) -> list[str]:
@@ -93,6 +100,7 @@ class Supervisor(Service):
         self.env = dict(os.environ)
         if config.streams.dir:
             self.env["MILK_SHM_DIR"] = config.streams.dir
+        self._next_hang_check = 0.0
 
     def connect(self) -> bool:
         for child in self.children:
@@ -112,7 +120,7 @@ class Supervisor(Service):
         deadline = time.monotonic() + self.config.supervisor.ready_timeout_s
         while not self.stopping:
             status = read_status(self.run_dir, child.name)
-            if status and status.get("pid") == child.pid and status.get("state") in READY_STATES:
+            if published_ready(status, child.pid):
                 self.log.notice(f"{child.name} is {State(status['state']).name}")
                 return True
             if not child.running():
@@ -131,11 +139,15 @@ class Supervisor(Service):
     def step(self) -> None:
         s = self.config.supervisor
         now = time.monotonic()
+        check_hangs = s.hang_timeout_s and now >= self._next_hang_check
+        if check_hangs:
+            self._next_hang_check = now + HANG_CHECK_S
         for child in self.children:
             if child.running():
                 if child.backoff and now - child.started_at > HEALTHY_AFTER_S:
                     child.backoff = 0.0
-                self._kill_if_hung(child)
+                if check_hangs:
+                    self._kill_if_hung(child)
                 continue
             if child.finished:
                 continue
@@ -167,7 +179,7 @@ class Supervisor(Service):
         loop) is older than ``supervisor.hang_timeout_s`` (a hung or stopped process; systemd's
         watchdog does this for the units); it is then restarted as a crash."""
         limit = self.config.supervisor.hang_timeout_s
-        status = read_status(self.run_dir, child.name) if limit else None
+        status = read_status(self.run_dir, child.name)
         if not status or status.get("pid") != child.pid:
             return                     # not published yet (starting)
         age = time.time() - status["time"]

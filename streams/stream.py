@@ -736,7 +736,6 @@ class Reader:
     def _start_at_current(self):
         s = self._stream
         self._skip_margin = 0
-        self._last_cnt0 = s.cnt0
         if s.ring:
             deadline = time.monotonic() + 1.0
             head = s._head()
@@ -744,8 +743,9 @@ class Reader:
                 head = s._head()
             if head is None:   # a writer killed mid-frame left the write flag set: its position
                 head = (s._hQ[_CBCYCLE] * s.ring + s._hI[_CBINDEX], s.cnt0)
-            self._next = head[0] + 1
-            self._last_cnt0 = head[1]
+            self._next, self._last_cnt0 = head[0] + 1, head[1]
+        else:
+            self._last_cnt0 = s.cnt0
 
     def _claim_slot(self):
         s = self._stream
