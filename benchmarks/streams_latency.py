@@ -3,7 +3,9 @@
     python benchmarks/streams_latency.py [--frames 20000] [--rate 1000] [--rings 64,1024]
 
 1. Per-call costs, one process (min over repeats of many calls): Stream.write and its parts,
-   Reader.read of a frame already there and its parts, the semaphore calls.
+   Reader.read of a frame already there and its parts, the semaphore calls. Stream.write
+   through its compiled publishing step (streams/_publish.c) and through the pure-Python one,
+   side by side, back to back and right after a 1 ms sleep, with their ratio.
 2. One-way latency, reader in another process, 64x64 float32 at ``--rate`` Hz: the writer
    stamps atime = CLOCK_REALTIME just before ``write``; the reader subtracts it from
    CLOCK_REALTIME when ``read`` returns. For the blocking reader and the spinning one, each next
@@ -14,6 +16,8 @@
    Each reader reports the CPU it used (process time / wall time), and how the latency splits
    at the frame's writetime (stamped inside ``write`` after both copies, just before cnt0 is
    bumped): the writer's own ``write`` up to it, then the hand-off to the reader's return.
+   Each stream run is made twice, one after the other, writing through the compiled step
+   and through the pure-Python one (``--write-paths``).
 3. Maximum sustained rate with one reader, per ring depth: a run passes when the reader got
    every frame written, in order (cnt0 + 1 each time) and lost none. The free-running writer is
    tried first; when it loses frames the rate is bisected between a passing and a failing one.
@@ -39,6 +43,7 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from streams import FrameInfo, Stream  # noqa: E402
 from streams import semaphore  # noqa: E402
+from streams import stream as stream_module  # noqa: E402
 
 SHAPE = (64, 64)
 _NS = 1_000_000_000
@@ -96,6 +101,13 @@ def breakdown():
     print("Stream.write, 64x64 float32, ring 64, 10 semaphores:")
     at_cap = per_call("write(), every semaphore at the cap (nothing to post)",
                       lambda: s.write(frame))
+    compiled = s._publisher
+    if compiled is not None:
+        s._publisher = None
+        python = per_call("  the same through the pure-Python publishing step",
+                          lambda: s.write(frame))
+        s._publisher = compiled
+        print(f"  => the compiled step is {python / at_cap:.1f}x faster back to back")
     per_call("  two 16 KB frame copies (data + ring slot)",
              lambda: (s._data.__setitem__(Ellipsis, frame),
                       s._cb_slots[1].__setitem__(Ellipsis, frame)))
@@ -130,7 +142,13 @@ def breakdown():
     print("the same calls one at a time right after a 1 ms sleep (what a paced writer or a "
           "woken reader pays):")
     r._next = s._head()[0] + 1
-    cold("write(), nothing to post", lambda: s.write(frame))
+    cold_write = cold("write(), nothing to post", lambda: s.write(frame))
+    if compiled is not None:
+        s._publisher = None
+        cold_python = cold("  the same through the pure-Python publishing step",
+                           lambda: s.write(frame))
+        s._publisher = compiled
+        print(f"  => the compiled step is {cold_python / cold_write:.1f}x faster after a sleep")
     cold("sem_post, nobody waiting", mine.post)
     cold("read() of a frame written just before the sleep",
          lambda: r.read(1.0, out=out), before=lambda: s.write(frame))
@@ -141,8 +159,8 @@ def breakdown():
     os.unlink(s.path)
 
 
-def cold(label: str, fn, samples: int = 1000, before=None) -> None:
-    """Median cost (us) of one ``fn()`` timed right after a 1 ms sleep, printed."""
+def cold(label: str, fn, samples: int = 1000, before=None) -> float:
+    """Median cost (us) of one ``fn()`` timed right after a 1 ms sleep, printed and returned."""
     took = []
     for _ in range(samples):
         if before is not None:
@@ -151,7 +169,9 @@ def cold(label: str, fn, samples: int = 1000, before=None) -> None:
         t0 = time.perf_counter_ns()
         fn()
         took.append(time.perf_counter_ns() - t0)
-    print(f"  {label:<66} {np.median(took) / 1e3:6.2f} us")
+    median = float(np.median(took)) / 1e3
+    print(f"  {label:<66} {median:6.2f} us")
+    return median
 
 
 # ---------------------------------------------------------------- 2. latency
@@ -214,9 +234,15 @@ def pace(rate: float, seconds: float | None, frames: int, step):
     return n, (time.monotonic_ns() - t0) / 1e9
 
 
-def run_stream(name, frames, rate, seconds, ring, spin, keep_latency, anticipate=0.0):
-    """One writer here, one reader process; returns (written, elapsed s, reader's report)."""
+def run_stream(name, frames, rate, seconds, ring, spin, keep_latency, anticipate=0.0,
+               write_path="compiled"):
+    """One writer here, one reader process; returns (written, elapsed s, reader's report).
+
+    ``write_path``: "compiled" writes through the extension when it is built, "python" through
+    the pure-Python publishing step."""
     s = Stream.create(name, SHAPE, "float32", ring=ring)
+    if write_path == "python":
+        s._publisher = None
     proc = start_reader(name, frames, spin, anticipate, keep_latency)
     frame = np.zeros(SHAPE, np.float32)
     clock = time.clock_gettime_ns
@@ -278,7 +304,7 @@ def run_floor(frames: int, rate: float, spin: bool, carry: bool = False):
     time.sleep(0.2)
     count = [0]
 
-    def step():
+    def step(words=words, shared=shared, sem=sem):   # bound now: the names are deleted below
         words[0] = time.clock_gettime_ns(time.CLOCK_REALTIME)
         if carry:
             shared[...] = frame
@@ -292,14 +318,15 @@ def run_floor(frames: int, rate: float, spin: bool, carry: bool = False):
         chunks.append(chunk)
     os.close(pipe_r)
     os.waitpid(pid, 0)
-    del words, shared, anchor, sem
+    del step, words, shared, anchor, sem              # every view of the mapping, then unmap
     mm.close()
     return np.frombuffer(b"".join(chunks), np.int64)
 
 
-def report_reader(written: int, got: dict) -> None:
+def report_reader(written: int, got: dict, write_path: str) -> None:
     """One latency run's line: frames received, lost, out of order, percentiles, reader CPU."""
-    print(f"  Stream -> Reader, {got['n']} of {written} received, {got['lost']} lost, "
+    print(f"  Stream -> Reader, {write_path} write, {got['n']} of {written} received, "
+          f"{got['lost']} lost, "
           f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}  "
           f"reader CPU {got['cpu']:.0%}")
     if got["n"]:
@@ -321,18 +348,32 @@ def latency(args):
         carried = run_floor(args.floor_frames, args.rate, spin > 0, carry=True)
         print(f"  the same carrying the frame (one copy in, one out), {carried.size} of "
               f"{args.floor_frames}:  {percentiles(carried)}")
-        written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, spin,
-                                     True)
-        report_reader(written, got)
-        if floor.size and carried.size and got["n"]:
-            print(f"  p50 ratio stream / bare: {np.median(got['lat_ns']) / np.median(floor):.2f}"
-                  f", stream / bare carrying the frame: "
-                  f"{np.median(got['lat_ns']) / np.median(carried):.2f}")
+        p50 = {}
+        for path in args.write_paths:
+            written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, spin,
+                                         True, write_path=path)
+            report_reader(written, got, path)
+            if floor.size and carried.size and got["n"]:
+                p50[path] = np.median(got["lat_ns"])
+                print(f"    p50 ratio stream / bare: {p50[path] / np.median(floor):.2f}, "
+                      f"stream / bare carrying the frame: {p50[path] / np.median(carried):.2f}")
+        compare_paths(p50)
     print(f"\nlatency, {SHAPE[0]}x{SHAPE[1]} float32 at {args.rate:.0f} Hz, reader anticipating "
           f"(asleep until {args.anticipate * 1e6:g} us before each expected frame) ({load()}):")
-    written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, 0.0, True,
-                                 anticipate=args.anticipate)
-    report_reader(written, got)
+    p50 = {}
+    for path in args.write_paths:
+        written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, 0.0, True,
+                                     anticipate=args.anticipate, write_path=path)
+        report_reader(written, got, path)
+        if got["n"]:
+            p50[path] = np.median(got["lat_ns"])
+    compare_paths(p50)
+
+
+def compare_paths(p50: dict) -> None:
+    """The ratio of the pure-Python write's p50 latency to the compiled one's, when both ran."""
+    if len(p50) == 2:
+        print(f"  p50 ratio python write / compiled write: {p50['python'] / p50['compiled']:.2f}")
 
 
 # ---------------------------------------------------------------- 3. sustained rate
@@ -389,12 +430,21 @@ def main():
                    help="the rate trials' reader polls this long before blocking (s; 0: blocking)")
     p.add_argument("--rate-precision", type=float, default=0.05,
                    help="stop the rate bisection at this relative width")
+    p.add_argument("--write-paths", type=lambda t: t.split(","), default=None,
+                   help="comma list of the writer's publishing steps for the latency runs: "
+                   "compiled,python (default: both when the extension is built, else python)")
     p.add_argument("--skip", default="", help="comma list of parts to skip: calls,latency,rate")
     p.add_argument("--fifo", type=int, default=0, metavar="PRIO",
                    help="run the readers SCHED_FIFO at this priority (needs the privilege; "
                    "0: the normal scheduler). The writer stays normal: its busy-wait pacing "
                    "at SCHED_FIFO would trip the kernel's RT throttling")
     args = p.parse_args()
+    built = stream_module._publish is not None
+    if args.write_paths is None:
+        args.write_paths = ["compiled", "python"] if built else ["python"]
+    if "compiled" in args.write_paths and not built:
+        p.error("--write-paths compiled: streams._publish is not built "
+                f"(or {stream_module.NO_EXTENSION_ENV} is set)")
     os.environ[FIFO_ENV] = str(args.fifo)
     if args.cpus:
         writer_cpu, os.environ[CPU_ENV] = args.cpus.split(",")
@@ -408,6 +458,7 @@ def main():
           f"{os.cpu_count()} cpus ({platform.processor() or platform.machine()}), "
           f"Python {platform.python_version()}, numpy {np.__version__}, "
           f"semaphore counts read from memory: {semaphore.VALUE_WORD_IS_COUNT}, "
+          f"compiled write step built: {built}, "
           f"readers {f'SCHED_FIFO {args.fifo}' if args.fifo else 'normal scheduling'}, "
           f"{f'writer/reader pinned to CPUs {args.cpus}' if args.cpus else 'not pinned'}, "
           f"streams in {os.environ['MILK_SHM_DIR']}; "

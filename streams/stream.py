@@ -24,6 +24,14 @@ from . import layout
 from .errors import NoFreeSemaphoreError, StreamChangedError, StreamError, StreamFormatError
 from .semaphore import InFileSemaphore, SemaphoreArray
 
+NO_EXTENSION_ENV = "RTFA_STREAMS_NO_EXTENSION"   # set: write through the pure-Python path
+try:   # the compiled publishing step of Stream.write (streams/_publish.c), when it was built
+    from . import _publish
+except ImportError:
+    _publish = None
+if os.environ.get(NO_EXTENSION_ENV) or (_publish and _publish.SEM_T_SIZE != layout.SEM_T_SIZE):
+    _publish = None
+
 DEFAULT_MODE = 0o660
 RELINK_POLL_S = 0.2     # longest single semaphore wait before the reader checks for a new writer
 PERIOD_STEPS = 15       # frame steps whose median is an anticipating reader's writer period
@@ -325,9 +333,10 @@ class Stream:
             self._sem_array = SemaphoreArray(views[0][sec.semaphores:sec.semaphores + sem_bytes],
                                              ctypes.addressof(self._base) + sec.semaphores, h.sem)
             self._sems = self._sem_array.sems
+            self._publisher = _publisher(mm, sec, h, self._data.nbytes) if _publish else None
         else:
             from .legacy import open_named_semaphores
-            self._base = self._sem_array = None
+            self._base = self._sem_array = self._publisher = None
             self._sems = open_named_semaphores(os.path.dirname(path), self.name, h.sem)
 
     # ---------------------------------------------------------------- making and opening
@@ -410,7 +419,9 @@ class Stream:
         """Unmap the stream (the file stays)."""
         if self._mm is None:
             return
-        self._hdr = self._data = self._base = None
+        if self._publisher is not None:
+            self._publisher.release()
+        self._hdr = self._data = self._base = self._publisher = None
         self._cb_slots = []
         self._read_pid = None
         self.keywords = None
@@ -480,7 +491,9 @@ class Stream:
         """Copy ``frame`` in, stamp it, bump cnt0, post the semaphores; return the new cnt0.
 
         Every semaphore whose value is below 10 is posted and gets this PID in semWritePID
-        (ImageStreamIO's rule), so C readers waiting on a fixed index are woken too.
+        (ImageStreamIO's rule), so C readers waiting on a fixed index are woken too. The frame
+        is checked here; the publishing steps run in C (streams/_publish.c) where the extension
+        was built, else the same steps in Python (``RTFA_STREAMS_NO_EXTENSION=1`` forces that).
 
         Parameters
         ----------
@@ -497,13 +510,24 @@ class Stream:
         if arr.shape != self.shape or arr.dtype != self.dtype:
             raise ValueError(f"stream '{self.name}' expects shape {self.shape} dtype "
                              f"{self.dtype}; got shape {arr.shape} dtype {arr.dtype}")
-        hB, hI, hQ, hq = self._hB, self._hI, self._hQ, self._hq
-        old_cnt0 = hQ[_CNT0]
+        old_cnt0 = self._hQ[_CNT0]
         new_cnt0 = old_cnt0 + 1 if cnt0 is None else int(cnt0)
         if not old_cnt0 < new_cnt0 < 2**64:   # checked before the write flag is raised
             raise ValueError(f"stream '{self.name}': cnt0 must increase, it is {old_cnt0} "
                              f"and the next would be {new_cnt0} (at most 2**64 - 1)")
         a_sec, a_nsec = divmod(_now_ns() if atime is None else _time_to_ns(atime), _NS)
+        if self._publisher is None:
+            self._publish_python(arr, new_cnt0, a_sec, a_nsec)
+            return new_cnt0
+        if not arr.flags.c_contiguous:
+            arr = np.ascontiguousarray(arr)
+        self._publisher.publish(arr, new_cnt0, a_sec, a_nsec, _pid)
+        return new_cnt0
+
+    def _publish_python(self, arr: np.ndarray, new_cnt0: int, a_sec: int, a_nsec: int) -> None:
+        """The publishing step of ``write`` without the extension: flag, copies, metadata,
+        times, ring index, cnt0, flag, posts (streams/_publish.c does the same in C)."""
+        hB, hI, hQ, hq = self._hB, self._hI, self._hQ, self._hq
         ring = self.ring
         hB[_WRITE] = 1
         self._data[...] = arr
@@ -534,7 +558,6 @@ class Stream:
         hQ[_CNT0] = new_cnt0
         hB[_WRITE] = 0
         self._sem_array.post_below(layout.SEMAPHORE_MAXVAL, self._wpid, _pid)
-        return new_cnt0
 
     # ---------------------------------------------------------------- reading helpers
     def reader(self) -> "Reader":
@@ -646,6 +669,20 @@ def _output_buffer(stream: Stream, out: np.ndarray | None) -> np.ndarray:
         raise ValueError(f"out must be a C-contiguous array of shape {stream.shape} dtype "
                          f"{stream.dtype}; got shape {out.shape} dtype {out.dtype}")
     return out
+
+
+def _publisher(mm: mmap.mmap, sec: layout.Sections, h: layout.Header, frame_bytes: int):
+    """The extension's Publisher for a mapped 2.00 stream, given every offset it writes at."""
+    md = layout.CBFrameMD
+    return _publish.Publisher(
+        mm, frame_bytes=frame_bytes, ring=int(h.CBsize), nsem=int(h.sem),
+        sem_cap=layout.SEMAPHORE_MAXVAL, data=sec.data, cb_data=sec.cb_data,
+        cb_metadata=sec.cb_metadata, md_size=layout.CBFRAMEMD_SIZE, md_cnt0=md.cnt0.offset,
+        md_cnt1=md.cnt1.offset, md_atime=md.atime.offset, md_writetime=md.writetime.offset,
+        write=_H.write.offset, cnt0=_H.cnt0.offset, cnt1=_H.cnt1.offset,
+        CBindex=_H.CBindex.offset, CBcycle=_H.CBcycle.offset, atime=_H.atime.offset,
+        writetime=_H.writetime.offset, semaphores=sec.semaphores,
+        sem_write_pid=sec.sem_write_pid)
 
 
 def _initialize(mm, sec, name, shape, size, nelement, dt, imagetype, nkw, nsem, ring, inode):

@@ -61,7 +61,7 @@ def test_read_into_caller_buffer(shm):
     s.close()
 
 
-def test_ring_lossless_within_depth_and_exact_loss_beyond(shm):
+def test_ring_lossless_within_depth_and_exact_loss_beyond(shm, write_path):
     ring = 16
     s = Stream.create("ring", shape=(4, 4), ring=ring)
     r = s.reader()
@@ -79,7 +79,7 @@ def test_ring_lossless_within_depth_and_exact_loss_beyond(shm):
     s.close()
 
 
-def test_explicit_cnt0_is_carried(shm):
+def test_explicit_cnt0_is_carried(shm, write_path):
     s = Stream.create("hw", shape=(2, 2), ring=8)
     r = s.reader()
     s.write(frame((2, 2), 0), cnt0=1000)
@@ -116,7 +116,7 @@ def test_no_ring_stream_sees_newest_and_counts_jumps(shm):
     s.close()
 
 
-def test_bad_write_leaves_stream_unchanged(shm):
+def test_bad_write_leaves_stream_unchanged(shm, write_path):
     s = Stream.create("strict", shape=(4, 6), dtype="float32", ring=4)
     s.write(frame((4, 6), 1.0))
     before = open(s.path, "rb").read()
@@ -378,16 +378,21 @@ def test_timeout_waits_as_long_as_asked(shm):
     s.close()
 
 
-@pytest.mark.parametrize("value_word", [True, False], ids=["count-from-memory", "sem_getvalue"])
-def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, value_word):
+@pytest.mark.parametrize("write_path, value_word",
+                         [("python", True), ("python", False), ("compiled", False)],
+                         ids=["python-count-from-memory", "python-sem_getvalue", "compiled"],
+                         indirect=["write_path"])
+def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, write_path, value_word):
     """ImageStreamIO's rule: each write posts every semaphore whose value is below 10 and puts
     the writer's PID in its semWritePID; one at the cap is not posted. A C reader waiting on a
-    fixed index it never claimed is woken too."""
+    fixed index it never claimed is woken too. (The Python path reads the counts from memory or
+    through sem_getvalue; the compiled one always calls sem_getvalue.)"""
     if value_word and not semaphore.VALUE_WORD_IS_COUNT:
         pytest.skip("this libc's sem_t does not keep the count in its first word")
     monkeypatch.setattr(semaphore, "VALUE_WORD_IS_COUNT", value_word)
     s = Stream.create("posts", shape=(2,), semaphores=3)
     assert (s._sem_array._words is not None) == value_word      # the path this case names
+    assert (s._publisher is not None) == (write_path == "compiled")
     r = s.reader()
     zeros = np.zeros(2, np.float32)
     for k in range(1, 13):
@@ -520,7 +525,7 @@ def test_a_slot_named_by_a_reused_pid_is_free(shm):
     s.close()
 
 
-def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm):
+def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm, write_path):
     s = Stream.create("forked", shape=(2,), semaphores=2)
     pid = os.fork()
     if pid == 0:
@@ -533,7 +538,7 @@ def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm):
     s.close()
 
 
-def test_writing_a_closed_stream_says_it_is_closed(shm):
+def test_writing_a_closed_stream_says_it_is_closed(shm, write_path):
     s = Stream.create("shut", shape=(2, 2), ring=4)
     s.close()
     with pytest.raises(StreamError, match="stream 'shut' is closed"):
