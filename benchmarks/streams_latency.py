@@ -1,6 +1,6 @@
 """Writer-to-reader latency, sustained rate and per-call costs of streams (a script, not a test).
 
-    python benchmarks/streams_latency.py [--frames 20000] [--rate 1000] [--rings 64,1024]
+    python benchmarks/streams_latency.py [--frames 20000] [--rate 1000] [--rings 64,128,1024]
 
 1. Per-call costs, one process (min over repeats of many calls): Stream.write and its parts,
    Reader.read of a frame already there and its parts, the semaphore calls. Stream.write
@@ -21,6 +21,10 @@
 3. Maximum sustained rate with one reader, per ring depth: a run passes when the reader got
    every frame written, in order (cnt0 + 1 each time) and lost none. The free-running writer is
    tried first; when it loses frames the rate is bisected between a passing and a failing one.
+   A reader stopped for t s loses frames once t x rate exceeds the ring, so this part begins
+   by measuring how long the machine itself stops a process: one busy loop pinned to each CPU,
+   all at once and nothing else of ours running, records every gap between two clock reads
+   over 0.5 ms (on a virtual machine, the host taking the CPU away; ``--stall-seconds``).
 
 The machine's load average is printed before every part (our own two processes add to it).
 """
@@ -101,13 +105,9 @@ def breakdown():
     print("Stream.write, 64x64 float32, ring 64, 10 semaphores:")
     at_cap = per_call("write(), every semaphore at the cap (nothing to post)",
                       lambda: s.write(frame))
-    compiled = s._publisher
-    if compiled is not None:
-        s._publisher = None
-        python = per_call("  the same through the pure-Python publishing step",
-                          lambda: s.write(frame))
-        s._publisher = compiled
-        print(f"  => the compiled step is {python / at_cap:.1f}x faster back to back")
+    against_python_write(s, at_cap, "back to back",
+                         lambda: per_call("  the same through the pure-Python publishing step",
+                                          lambda: s.write(frame)))
     per_call("  two 16 KB frame copies (data + ring slot)",
              lambda: (s._data.__setitem__(Ellipsis, frame),
                       s._cb_slots[1].__setitem__(Ellipsis, frame)))
@@ -143,12 +143,9 @@ def breakdown():
           "woken reader pays):")
     r._next = s._head()[0] + 1
     cold_write = cold("write(), nothing to post", lambda: s.write(frame))
-    if compiled is not None:
-        s._publisher = None
-        cold_python = cold("  the same through the pure-Python publishing step",
-                           lambda: s.write(frame))
-        s._publisher = compiled
-        print(f"  => the compiled step is {cold_python / cold_write:.1f}x faster after a sleep")
+    against_python_write(s, cold_write, "after a sleep",
+                         lambda: cold("  the same through the pure-Python publishing step",
+                                      lambda: s.write(frame)))
     cold("sem_post, nobody waiting", mine.post)
     cold("read() of a frame written just before the sleep",
          lambda: r.read(1.0, out=out), before=lambda: s.write(frame))
@@ -157,6 +154,18 @@ def breakdown():
     r.close()
     s.close()
     os.unlink(s.path)
+
+
+def against_python_write(s: Stream, compiled_us: float, when: str, measure) -> None:
+    """When ``s`` writes through the extension: ``measure()`` (us) with it switched off, and
+    the ratio to ``compiled_us``."""
+    compiled = s._publisher
+    if compiled is None:
+        return
+    s._publisher = None
+    python_us = measure()
+    s._publisher = compiled
+    print(f"  => the compiled step is {python_us / compiled_us:.1f}x faster {when}")
 
 
 def cold(label: str, fn, samples: int = 1000, before=None) -> float:
@@ -377,6 +386,35 @@ def compare_paths(p50: dict) -> None:
 
 
 # ---------------------------------------------------------------- 3. sustained rate
+def stall_probe(cpu: int, seconds: float) -> None:
+    """Child: busy-loop pinned to ``cpu`` for ``seconds``; print the gaps over 0.5 ms (ms)."""
+    os.sched_setaffinity(0, {cpu})
+    clock = time.monotonic_ns
+    last = clock()
+    t_end = last + int(seconds * 1e9)
+    gaps = []
+    while last < t_end:
+        now = clock()
+        if now - last > 500_000:
+            gaps.append((now - last) / 1e6)
+        last = now
+    print(json.dumps(gaps), flush=True)
+
+
+def machine_stalls(seconds: float) -> None:
+    """Every CPU's stalls at once (stall_probe), and the ring each would take at 20 kHz."""
+    cpus = sorted(os.sched_getaffinity(0))
+    print(f"\nthe machine's own stalls, a busy loop pinned to each of CPUs {cpus} for "
+          f"{seconds:g} s ({load()}):")
+    procs = [subprocess.Popen([sys.executable, __file__, "--stall-probe", str(cpu), str(seconds)],
+                              stdout=subprocess.PIPE, text=True) for cpu in cpus]
+    for cpu, proc in zip(cpus, procs):
+        gaps = np.array(json.loads(proc.communicate(timeout=seconds + 60)[0]))
+        worst = gaps.max() if gaps.size else 0.0
+        print(f"  CPU {cpu}: {gaps.size} gaps over 0.5 ms, {np.sum(gaps > 2)} over 2 ms, longest "
+              f"{worst:.2f} ms (at 20 kHz, {worst * 20:.0f} frames)")
+
+
 def rate_trial(rate, ring, seconds, spin):
     written, elapsed, got = run_stream("bench_rate", 10**9, rate, seconds, ring, spin, False)
     ok = got["lost"] == 0 and got["disorder"] == 0 and got["n"] == written
@@ -388,6 +426,7 @@ def rate_trial(rate, ring, seconds, spin):
 
 
 def sustained(args):
+    machine_stalls(args.stall_seconds)
     for ring in args.rings:
         reader = (f"one reader spinning up to {args.rate_spin * 1e3:g} ms" if args.rate_spin
                   else "one blocking reader")
@@ -423,9 +462,12 @@ def main():
     p.add_argument("--cpus", default="", metavar="W,R",
                    help="pin the writer (this process) to CPU W and the readers to CPU R "
                    "(default: the scheduler places them)")
-    p.add_argument("--rings", type=lambda t: [int(x) for x in t.split(",")], default=[64, 1024],
+    p.add_argument("--rings", type=lambda t: [int(x) for x in t.split(",")],
+                   default=[64, 128, 1024],
                    help="ring depths of the sustained-rate search")
     p.add_argument("--rate-seconds", type=float, default=3.0, help="length of a rate trial (s)")
+    p.add_argument("--stall-seconds", type=float, default=10.0,
+                   help="length of the machine-stall probe before the rate trials (s)")
     p.add_argument("--rate-spin", type=float, default=0.0,
                    help="the rate trials' reader polls this long before blocking (s; 0: blocking)")
     p.add_argument("--rate-precision", type=float, default=0.05,
@@ -477,7 +519,9 @@ def main():
 
 
 if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "--reader":
+    if len(sys.argv) > 1 and sys.argv[1] == "--stall-probe":
+        stall_probe(int(sys.argv[2]), float(sys.argv[3]))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--reader":
         reader_main(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]),
                     bool(int(sys.argv[6])))
     else:

@@ -8,8 +8,12 @@
  * (streams.layout), so this file knows no layout of its own; they are checked against the mapping
  * once, when the Publisher is made.
  *
- * Readers rely on the stores becoming visible in program order: x86_64 guarantees it for the
- * hardware (TSO), the compiler barriers below for the compiler.
+ * Readers rely on the stores becoming visible in program order (flag, frame, metadata, cnt0,
+ * flag): each step is separated by a release fence, which costs no instruction on x86_64 (TSO
+ * keeps stores in order; the fence stops the compiler moving them) and orders the stores on
+ * weakly ordered CPUs too. The GIL is held throughout: AO frames are small (both copies of a
+ * 256x256 float32 frame take tens of us), and a released GIL would let another thread unmap the
+ * stream mid-copy.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -18,7 +22,7 @@
 #include <string.h>
 #include <time.h>
 
-#define COMPILER_BARRIER() __asm__ __volatile__("" ::: "memory")
+#define STORE_FENCE() __atomic_thread_fence(__ATOMIC_RELEASE)
 
 typedef struct {
     PyObject_HEAD
@@ -61,7 +65,7 @@ Publisher_publish(Publisher *self, PyObject *const *args, Py_ssize_t nargs)
     char *base = self->mapping.buf;
     volatile uint8_t *write_flag = AT(uint8_t, self->h_write);
     *write_flag = 1;
-    COMPILER_BARRIER();
+    STORE_FENCE();
     memcpy(base + self->data, frame.buf, (size_t)self->frame_bytes);
     uint32_t index = 0;
     uint64_t cycle = 0;
@@ -96,11 +100,11 @@ Publisher_publish(Publisher *self, PyObject *const *args, Py_ssize_t nargs)
         *AT(uint64_t, self->h_cbcycle) = cycle;
         *AT(uint32_t, self->h_cbindex) = index;
     }
-    COMPILER_BARRIER();
+    STORE_FENCE();
     *(volatile uint64_t *)AT(uint64_t, self->h_cnt0) = cnt0;
-    COMPILER_BARRIER();
+    STORE_FENCE();
     *write_flag = 0;
-    COMPILER_BARRIER();
+    STORE_FENCE();
     for (Py_ssize_t i = 0; i < self->nsem; i++) {
         sem_t *sem = AT(sem_t, self->semaphores) + i;
         int value;
