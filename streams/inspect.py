@@ -20,7 +20,8 @@ def _writer_pid(s: Stream) -> int:
 
 
 def list_streams(directory: str | None = None, sample_s: float = 0.2) -> list[dict]:
-    """Summaries of every stream in ``directory`` (default shm_dir()).
+    """Summaries of every stream in ``directory`` (default shm_dir()), each opened read-only
+    (read permission is enough; nothing is written).
 
     The rate (Hz) is measured from cnt0 over ``sample_s`` seconds. A file that cannot be
     opened gets a row with only ``name`` and ``error``.
@@ -30,7 +31,7 @@ def list_streams(directory: str | None = None, sample_s: float = 0.2) -> list[di
     for path in sorted(glob.glob(os.path.join(directory, "*" + SUFFIX))):
         name = os.path.basename(path)[: -len(SUFFIX)]
         try:
-            s = Stream.open_path(path)
+            s = Stream.open_path(path, readonly=True)
         except (OSError, StreamError) as exc:
             rows.append({"name": name, "error": str(exc)})
             continue
@@ -65,8 +66,9 @@ def format_listing(rows: list[dict]) -> str:
 
 
 def show_stream(name: str) -> str:
-    """Header fields, section offsets, keywords and semaphore values of stream ``name``."""
-    with Stream.open(name) as s:
+    """Header fields, section offsets, keywords and semaphore values of stream ``name``
+    (opened read-only: read permission is enough)."""
+    with Stream.open(name, readonly=True) as s:
         h = s.header
         history = s.sections.data == layout.LEGACY_HISTORY_HEADER_SIZE   # the released 1.05 header
         lines = [f"stream {name}  ({s.path}, {os.path.getsize(s.path)} bytes)",

@@ -186,9 +186,10 @@ class Keywords(MutableMapping):
     while ``cnt`` changes across it.
     """
 
-    def __init__(self, slots, stream_name: str):
+    def __init__(self, slots, stream_name: str, readonly: bool = False):
         self._slots = slots
         self._stream_name = stream_name
+        self._readonly = readonly
 
     def _index(self, name: str) -> int | None:
         key = name.encode()
@@ -232,6 +233,9 @@ class Keywords(MutableMapping):
 
     def set(self, name: str, value, comment: str | None = None) -> None:
         """Set keyword ``name`` (≤ 15 ASCII chars) to ``value``, optionally with a comment."""
+        if self._readonly:
+            raise StreamError(f"stream '{self._stream_name}' was opened read-only: keyword "
+                              f"{name!r} not set")
         if not name or len(name.encode()) > layout.KEYWORD_NAME_MAX:
             raise ValueError(f"keyword name {name!r} must be 1..{layout.KEYWORD_NAME_MAX} chars")
         if isinstance(value, (bool, np.bool_)) or not isinstance(
@@ -269,6 +273,9 @@ class Keywords(MutableMapping):
         kw.cnt += 1
 
     def __delitem__(self, name: str) -> None:
+        if self._readonly:
+            raise StreamError(f"stream '{self._stream_name}' was opened read-only: keyword "
+                              f"{name!r} not deleted")
         i = self._index(name)
         if i is None:
             raise KeyError(f"stream '{self._stream_name}' has no keyword {name!r}")
@@ -292,9 +299,10 @@ class Stream:
     """
 
     def __init__(self, path: str, fd: int, mm: mmap.mmap, version: str,
-                 sections: layout.Sections | None = None):
+                 sections: layout.Sections | None = None, readonly: bool = False):
         self.path = path
         self.version = version
+        self.readonly = readonly
         self._fd = fd
         self._mm = mm
         self._file_inode = os.fstat(fd).st_ino
@@ -311,7 +319,7 @@ class Stream:
         self._cb_slots = list(cb_data)                        # one numpy view per ring slot
         self._read_pid = np.ndarray((h.sem,), np.int32, buffer=mm, offset=sec.sem_read_pid)
         self.keywords = Keywords((layout.Keyword * h.NBkw).from_buffer(mm, sec.keywords),
-                                 self.name)
+                                 self.name, readonly)
         self._views = views = [memoryview(mm)]
 
         def view(offset: int, nbytes: int, fmt: str):
@@ -333,7 +341,8 @@ class Stream:
             self._sem_array = SemaphoreArray(views[0][sec.semaphores:sec.semaphores + sem_bytes],
                                              ctypes.addressof(self._base) + sec.semaphores, h.sem)
             self._sems = self._sem_array.sems
-            self._publisher = _publisher(mm, sec, h, self._data.nbytes) if _publish else None
+            self._publisher = (_publisher(mm, sec, h, self._data.nbytes)
+                               if _publish and not readonly else None)
         else:
             from .legacy import open_named_semaphores
             self._base = self._sem_array = self._publisher = None
@@ -388,15 +397,24 @@ class Stream:
         return cls(path, fd, mm, layout.VERSION)
 
     @classmethod
-    def open(cls, name: str) -> "Stream":
-        """Open an existing stream; FileNotFoundError names the path when it is absent."""
-        return cls.open_path(stream_path(name))
+    def open(cls, name: str, readonly: bool = False) -> "Stream":
+        """Open an existing stream; FileNotFoundError names the path when it is absent.
+
+        ``readonly``: for inspecting a stream one may not write (read permission is enough).
+        The file is opened read-only and mapped copy-on-write, so the header, keywords,
+        semaphore values and ``latest()`` follow the writer live, and nothing done through this
+        object can reach the file: ``write`` and keyword assignments are refused. A reader
+        (``reader()``) claims a slot and waits on a semaphore in the file, so it needs write
+        access and opens the file on its own.
+        """
+        return cls.open_path(stream_path(name), readonly)
 
     @classmethod
-    def open_path(cls, path: str) -> "Stream":
-        """Open the stream file at ``path``, refusing a corrupt, truncated or unknown one."""
+    def open_path(cls, path: str, readonly: bool = False) -> "Stream":
+        """Open the stream file at ``path``, refusing a corrupt, truncated or unknown one
+        (``readonly``: see :meth:`open`)."""
         try:
-            fd = os.open(path, os.O_RDWR)
+            fd = os.open(path, os.O_RDONLY if readonly else os.O_RDWR)
         except FileNotFoundError:
             raise FileNotFoundError(errno.ENOENT, "no stream file", path) from None
         try:
@@ -404,7 +422,7 @@ class Stream:
             if size <= layout.HEADER_SIZE:
                 raise StreamFormatError(f"{path}: file is {size} bytes, not more than the "
                                         f"{layout.HEADER_SIZE}-byte header: truncated")
-            mm = mmap.mmap(fd, size)
+            mm = mmap.mmap(fd, size, access=mmap.ACCESS_COPY if readonly else mmap.ACCESS_DEFAULT)
             try:
                 version, sections = layout.validate_header(layout.Header.from_buffer_copy(mm), size, path)
             except BaseException:
@@ -413,7 +431,7 @@ class Stream:
         except BaseException:
             os.close(fd)
             raise
-        return cls(path, fd, mm, version, sections)
+        return cls(path, fd, mm, version, sections, readonly)
 
     def close(self) -> None:
         """Unmap the stream (the file stays)."""
@@ -502,8 +520,9 @@ class Stream:
         cnt0 : set the frame counter to this value (must exceed the current one) instead of
             adding 1, e.g. to carry a camera's hardware frame number.
         """
-        if self._sem_array is None:
+        if self._sem_array is None or self.readonly:
             raise StreamError(f"stream '{self.name}' is closed" if self._mm is None else
+                              f"stream '{self.name}' was opened read-only" if self.readonly else
                               f"stream '{self.name}' is a legacy {self.version} stream: "
                               "read-only support")
         arr = frame if type(frame) is np.ndarray else np.asarray(frame)

@@ -1,15 +1,18 @@
 """The `rtfa stream` sub-commands, called through argparse as services/cli.py will."""
 import argparse
+import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
 
 from streams import Stream
 from streams.cli import add_stream_commands
-from streams.inspect import list_streams, watch_stream
+from streams.inspect import list_streams, show_stream, watch_stream
 
 
 def run(argv):
@@ -79,3 +82,62 @@ def test_cli_parses_watch_arguments():
     add_stream_commands(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["stream", "watch", "cam", "--seconds", "3"])
     assert args.name == "cam" and args.seconds == 3.0 and callable(args.func)
+
+
+
+def _without_write_access(path, fn):
+    """``fn()`` where ``path`` may be read but not written: in a child running as nobody when
+    this runs as root (root may write anything), else here with the file made read-only.
+    Returns (whether opening it for writing was refused, fn's result or the error it raised)."""
+    def attempt():
+        try:
+            os.close(os.open(path, os.O_RDWR))
+            refused = False
+        except PermissionError:
+            refused = True
+        try:
+            return refused, fn()
+        except Exception as exc:                  # reported to the test, not raised in a child
+            return refused, f"{type(exc).__name__}: {exc}"
+    if os.geteuid() != 0:
+        os.chmod(path, 0o444)
+        return attempt()
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.setgid(65534)
+            os.setuid(65534)
+            os.write(write_end, json.dumps(attempt()).encode())
+        finally:
+            os._exit(0)
+    os.close(write_end)
+    with os.fdopen(read_end, "rb") as pipe:
+        reply = pipe.read()
+    os.waitpid(pid, 0)
+    return tuple(json.loads(reply))
+
+
+def test_ls_and_show_need_only_read_permission(monkeypatch):
+    """An operator who may read a stream but not write it can still list and show it."""
+    directory = tempfile.mkdtemp(prefix="rtfa-readonly-", dir="/dev/shm")
+    try:
+        os.chmod(directory, 0o755)
+        monkeypatch.setenv("MILK_SHM_DIR", directory)
+        s = Stream.create("camro", shape=(4, 4), ring=2, mode=0o644)
+        s.keywords["EXPTIME"] = 0.5
+        s.write(np.ones((4, 4), np.float32))
+        before = open(s.path, "rb").read()
+
+        def inspect_it():
+            rows = list_streams(sample_s=0.01)
+            return [rows[0]["name"], rows[0]["cnt0"], rows[0].get("error"), show_stream("camro")]
+
+        refused, got = _without_write_access(s.path, inspect_it)
+        assert refused, "the check is void: this process may write the stream"
+        assert got[:3] == ["camro", 1, None], got
+        assert "EXPTIME" in got[3] and "0.5" in got[3] and "cnt0            1" in got[3]
+        assert open(s.path, "rb").read() == before
+        s.close()
+    finally:
+        shutil.rmtree(directory)

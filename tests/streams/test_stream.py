@@ -543,3 +543,32 @@ def test_writing_a_closed_stream_says_it_is_closed(shm, write_path):
     s.close()
     with pytest.raises(StreamError, match="stream 'shut' is closed"):
         s.write(frame((2, 2), 0))
+
+
+def test_a_read_only_view_follows_the_writer_and_cannot_change_the_file(shm):
+    s = Stream.create("peek", shape=(2, 3), ring=4, semaphores=2)
+    s.keywords["EXPTIME"] = 0.001
+    r = s.reader()
+    s.write(frame((2, 3), 1.0))
+    view = Stream.open("peek", readonly=True)
+    assert view.readonly and not s.readonly
+    s.write(frame((2, 3), 7.0))                  # written after the view was made: seen live
+    s.keywords["EXPTIME"] = 0.002
+    got, info = view.latest()
+    assert view.cnt0 == 2 and info.cnt0 == 2 and (got == 7.0).all()
+    assert view.keywords["EXPTIME"] == 0.002
+    assert view.semaphore_values() == s.semaphore_values() and view.reader_pids()[r.slot] > 0
+    before = open(s.path, "rb").read()
+    with pytest.raises(StreamError, match="stream 'peek' was opened read-only"):
+        view.write(frame((2, 3), 9.0))
+    with pytest.raises(StreamError, match="read-only: keyword 'EXPTIME' not set"):
+        view.keywords["EXPTIME"] = 5.0
+    with pytest.raises(StreamError, match="read-only: keyword 'EXPTIME' not deleted"):
+        del view.keywords["EXPTIME"]
+    assert open(s.path, "rb").read() == before
+    s.write(frame((2, 3), 8.0))
+    assert [r.read(1.0)[1].cnt0 for _ in range(3)] == [1, 2, 3]   # the real reader: all there
+    assert view.latest()[1].cnt0 == 3
+    view.close()
+    r.close()
+    s.close()
