@@ -24,14 +24,18 @@
 
 #define STORE_FENCE() __atomic_thread_fence(__ATOMIC_RELEASE)
 
-typedef struct {
-    PyObject_HEAD
-    Py_buffer mapping;   /* a writable export of the stream's mmap, held while in use */
-    int held;
+typedef struct {        /* sizes and byte offsets in the mapping, checked against it once */
     Py_ssize_t frame_bytes, ring, nsem, sem_cap;
     Py_ssize_t data, cb_data, cb_metadata, md_size, md_cnt0, md_cnt1, md_atime, md_writetime;
     Py_ssize_t h_write, h_cnt0, h_cnt1, h_cbindex, h_cbcycle, h_atime, h_writetime;
     Py_ssize_t semaphores, sem_write_pid;
+} Layout;
+
+typedef struct {
+    PyObject_HEAD
+    Py_buffer mapping;   /* a writable export of the stream's mmap, held while in use */
+    int held;
+    Layout at;
 } Publisher;
 
 #define AT(type, offset) ((type *)(base + (offset)))
@@ -43,10 +47,7 @@ Publisher_publish(Publisher *self, PyObject *const *args, Py_ssize_t nargs)
         PyErr_SetString(PyExc_TypeError, "publish(frame, cnt0, atime_sec, atime_nsec, pid)");
         return NULL;
     }
-    if (!self->held) {
-        PyErr_SetString(PyExc_ValueError, "the stream's mapping was released (stream closed)");
-        return NULL;
-    }
+    /* Every conversion (which may run Python code) comes before the mapping is looked at. */
     unsigned long long cnt0 = PyLong_AsUnsignedLongLong(args[1]);
     long long a_sec = PyLong_AsLongLong(args[2]);
     long long a_nsec = PyLong_AsLongLong(args[3]);
@@ -55,61 +56,65 @@ Publisher_publish(Publisher *self, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     Py_buffer frame;
     if (PyObject_GetBuffer(args[0], &frame, PyBUF_C_CONTIGUOUS) < 0)
-        return NULL;   /* BufferError for a non-contiguous frame: the caller copies it first */
-    if (frame.len != self->frame_bytes) {
-        PyErr_Format(PyExc_ValueError, "frame has %zd bytes, the stream's frames %zd",
-                     frame.len, self->frame_bytes);
+        return NULL;   /* a non-contiguous frame: the caller copies it first */
+    const Layout *at = &self->at;
+    if (!self->held || frame.len != at->frame_bytes) {
+        if (!self->held)
+            PyErr_SetString(PyExc_ValueError, "the stream's mapping was released (stream closed)");
+        else
+            PyErr_Format(PyExc_ValueError, "frame has %zd bytes, the stream's frames %zd",
+                         frame.len, at->frame_bytes);
         PyBuffer_Release(&frame);
         return NULL;
     }
     char *base = self->mapping.buf;
-    volatile uint8_t *write_flag = AT(uint8_t, self->h_write);
+    volatile uint8_t *write_flag = AT(uint8_t, at->h_write);
     *write_flag = 1;
     STORE_FENCE();
-    memcpy(base + self->data, frame.buf, (size_t)self->frame_bytes);
-    uint32_t index = 0;
+    memcpy(base + at->data, frame.buf, (size_t)at->frame_bytes);
+    uint64_t index = 0;   /* 64-bit: a corrupt CBindex of 2**32 - 1 wraps into the next cycle */
     uint64_t cycle = 0;
     char *md = NULL;
-    if (self->ring) {
-        index = *AT(uint32_t, self->h_cbindex) + 1;
-        cycle = *AT(uint64_t, self->h_cbcycle);
-        if (index >= (uint64_t)self->ring) {
+    if (at->ring) {
+        index = (uint64_t)*AT(uint32_t, at->h_cbindex) + 1;
+        cycle = *AT(uint64_t, at->h_cbcycle);
+        if (index >= (uint64_t)at->ring) {   /* cycle wraps modulo 2**64, as in Python */
             index = 0;
             cycle += 1;
         }
-        memcpy(base + self->cb_data + (Py_ssize_t)index * self->frame_bytes, frame.buf,
-               (size_t)self->frame_bytes);
-        md = base + self->cb_metadata + (Py_ssize_t)index * self->md_size;
-        *(uint64_t *)(md + self->md_cnt0) = cnt0;
-        *(uint64_t *)(md + self->md_cnt1) = *AT(uint64_t, self->h_cnt1);
-        ((int64_t *)(md + self->md_atime))[0] = a_sec;
-        ((int64_t *)(md + self->md_atime))[1] = a_nsec;
+        memcpy(base + at->cb_data + (Py_ssize_t)index * at->frame_bytes, frame.buf,
+               (size_t)at->frame_bytes);
+        md = base + at->cb_metadata + (Py_ssize_t)index * at->md_size;
+        *(uint64_t *)(md + at->md_cnt0) = cnt0;
+        *(uint64_t *)(md + at->md_cnt1) = *AT(uint64_t, at->h_cnt1);
+        ((int64_t *)(md + at->md_atime))[0] = a_sec;
+        ((int64_t *)(md + at->md_atime))[1] = a_nsec;
     }
     PyBuffer_Release(&frame);
     struct timespec now;
     clock_gettime(CLOCK_REALTIME, &now);
     if (md) {
-        ((int64_t *)(md + self->md_writetime))[0] = now.tv_sec;
-        ((int64_t *)(md + self->md_writetime))[1] = now.tv_nsec;
+        ((int64_t *)(md + at->md_writetime))[0] = now.tv_sec;
+        ((int64_t *)(md + at->md_writetime))[1] = now.tv_nsec;
     }
-    AT(int64_t, self->h_writetime)[0] = now.tv_sec;
-    AT(int64_t, self->h_writetime)[1] = now.tv_nsec;
-    AT(int64_t, self->h_atime)[0] = a_sec;
-    AT(int64_t, self->h_atime)[1] = a_nsec;
-    if (self->ring) {
-        *AT(uint64_t, self->h_cbcycle) = cycle;
-        *AT(uint32_t, self->h_cbindex) = index;
+    AT(int64_t, at->h_writetime)[0] = now.tv_sec;
+    AT(int64_t, at->h_writetime)[1] = now.tv_nsec;
+    AT(int64_t, at->h_atime)[0] = a_sec;
+    AT(int64_t, at->h_atime)[1] = a_nsec;
+    if (at->ring) {
+        *AT(uint64_t, at->h_cbcycle) = cycle;
+        *AT(uint32_t, at->h_cbindex) = (uint32_t)index;
     }
     STORE_FENCE();
-    *(volatile uint64_t *)AT(uint64_t, self->h_cnt0) = cnt0;
+    *(volatile uint64_t *)AT(uint64_t, at->h_cnt0) = cnt0;
     STORE_FENCE();
     *write_flag = 0;
     STORE_FENCE();
-    for (Py_ssize_t i = 0; i < self->nsem; i++) {
-        sem_t *sem = AT(sem_t, self->semaphores) + i;
+    for (Py_ssize_t i = 0; i < at->nsem; i++) {
+        sem_t *sem = AT(sem_t, at->semaphores) + i;
         int value;
-        if (sem_getvalue(sem, &value) == 0 && value < self->sem_cap) {
-            AT(int32_t, self->sem_write_pid)[i] = (int32_t)pid;
+        if (sem_getvalue(sem, &value) == 0 && value < at->sem_cap) {
+            AT(int32_t, at->sem_write_pid)[i] = (int32_t)pid;
             sem_post(sem);
         }
     }
@@ -145,49 +150,49 @@ Publisher_init(Publisher *self, PyObject *args, PyObject *kwargs)
         "md_size", "md_cnt0", "md_cnt1", "md_atime", "md_writetime", "write", "cnt0", "cnt1",
         "CBindex", "CBcycle", "atime", "writetime", "semaphores", "sem_write_pid", NULL};
     PyObject *mapping;
+    Layout at;   /* parsed and checked here; the Publisher takes it only when all is well */
     if (!PyArg_ParseTupleAndKeywords(
-            args, kwargs, "O$nnnnnnnnnnnnnnnnnnnnn", names, &mapping, &self->frame_bytes,
-            &self->ring, &self->nsem, &self->sem_cap, &self->data, &self->cb_data,
-            &self->cb_metadata, &self->md_size, &self->md_cnt0, &self->md_cnt1, &self->md_atime,
-            &self->md_writetime, &self->h_write, &self->h_cnt0, &self->h_cnt1, &self->h_cbindex,
-            &self->h_cbcycle, &self->h_atime, &self->h_writetime, &self->semaphores,
-            &self->sem_write_pid))
+            args, kwargs, "O$nnnnnnnnnnnnnnnnnnnnn", names, &mapping, &at.frame_bytes,
+            &at.ring, &at.nsem, &at.sem_cap, &at.data, &at.cb_data, &at.cb_metadata,
+            &at.md_size, &at.md_cnt0, &at.md_cnt1, &at.md_atime, &at.md_writetime, &at.h_write,
+            &at.h_cnt0, &at.h_cnt1, &at.h_cbindex, &at.h_cbcycle, &at.h_atime, &at.h_writetime,
+            &at.semaphores, &at.sem_write_pid))
         return -1;
-    if (self->held) {
-        PyBuffer_Release(&self->mapping);
-        self->held = 0;
-    }
-    if (PyObject_GetBuffer(mapping, &self->mapping, PyBUF_WRITABLE) < 0)
+    Py_buffer view;
+    if (PyObject_GetBuffer(mapping, &view, PyBUF_WRITABLE) < 0)
         return -1;
-    self->held = 1;
-    Py_ssize_t n = self->mapping.len;
-    Py_ssize_t ring = self->ring;
-    int ok = self->frame_bytes > 0 && ring >= 0 && ring <= UINT32_MAX && self->nsem >= 0
-        && fits(self->data, self->frame_bytes, 1, n, "data")
-        && fits(self->h_write, 1, 1, n, "write flag")
-        && fits(self->h_cnt0, 8, 8, n, "cnt0") && fits(self->h_cnt1, 8, 8, n, "cnt1")
-        && fits(self->h_cbindex, 4, 4, n, "CBindex") && fits(self->h_cbcycle, 8, 8, n, "CBcycle")
-        && fits(self->h_atime, 16, 8, n, "atime") && fits(self->h_writetime, 16, 8, n, "writetime")
-        && self->nsem <= PY_SSIZE_T_MAX / (Py_ssize_t)sizeof(sem_t)
-        && fits(self->semaphores, self->nsem * (Py_ssize_t)sizeof(sem_t), 8, n, "semaphores")
-        && fits(self->sem_write_pid, self->nsem * 4, 4, n, "semWritePID");
+    Py_ssize_t n = view.len;
+    Py_ssize_t ring = at.ring;
+    int ok = at.frame_bytes > 0 && ring >= 0 && ring <= UINT32_MAX && at.nsem >= 0
+        && fits(at.data, at.frame_bytes, 1, n, "data")
+        && fits(at.h_write, 1, 1, n, "write flag")
+        && fits(at.h_cnt0, 8, 8, n, "cnt0") && fits(at.h_cnt1, 8, 8, n, "cnt1")
+        && fits(at.h_cbindex, 4, 4, n, "CBindex") && fits(at.h_cbcycle, 8, 8, n, "CBcycle")
+        && fits(at.h_atime, 16, 8, n, "atime") && fits(at.h_writetime, 16, 8, n, "writetime")
+        && at.nsem <= PY_SSIZE_T_MAX / (Py_ssize_t)sizeof(sem_t)
+        && fits(at.semaphores, at.nsem * (Py_ssize_t)sizeof(sem_t), 8, n, "semaphores")
+        && fits(at.sem_write_pid, at.nsem * 4, 4, n, "semWritePID");
     if (ok && ring) {
-        ok = self->frame_bytes <= PY_SSIZE_T_MAX / ring && self->md_size <= PY_SSIZE_T_MAX / ring
-            && self->md_size % 8 == 0
-            && fits(self->cb_data, ring * self->frame_bytes, 1, n, "ring data")
-            && fits(self->cb_metadata, ring * self->md_size, 8, n, "ring metadata")
-            && fits(self->md_cnt0, 8, 8, self->md_size, "slot cnt0")
-            && fits(self->md_cnt1, 8, 8, self->md_size, "slot cnt1")
-            && fits(self->md_atime, 16, 8, self->md_size, "slot atime")
-            && fits(self->md_writetime, 16, 8, self->md_size, "slot writetime");
+        ok = at.frame_bytes <= PY_SSIZE_T_MAX / ring && at.md_size <= PY_SSIZE_T_MAX / ring
+            && at.md_size % 8 == 0
+            && fits(at.cb_data, ring * at.frame_bytes, 1, n, "ring data")
+            && fits(at.cb_metadata, ring * at.md_size, 8, n, "ring metadata")
+            && fits(at.md_cnt0, 8, 8, at.md_size, "slot cnt0")
+            && fits(at.md_cnt1, 8, 8, at.md_size, "slot cnt1")
+            && fits(at.md_atime, 16, 8, at.md_size, "slot atime")
+            && fits(at.md_writetime, 16, 8, at.md_size, "slot writetime");
     }
     if (!ok) {
         if (!PyErr_Occurred())
             PyErr_SetString(PyExc_ValueError, "frame_bytes, ring or nsem out of range");
-        PyBuffer_Release(&self->mapping);
-        self->held = 0;
+        PyBuffer_Release(&view);
         return -1;
     }
+    if (self->held)
+        PyBuffer_Release(&self->mapping);
+    self->mapping = view;
+    self->held = 1;
+    self->at = at;
     return 0;
 }
 

@@ -24,18 +24,20 @@ from . import layout
 from .errors import NoFreeSemaphoreError, StreamChangedError, StreamError, StreamFormatError
 from .semaphore import InFileSemaphore, SemaphoreArray
 
-NO_EXTENSION_ENV = "RTFA_STREAMS_NO_EXTENSION"   # set: write through the pure-Python path
+NO_EXTENSION_ENV = "RTFA_STREAMS_NO_EXTENSION"   # set (not "0"): write through pure Python
 try:   # the compiled publishing step of Stream.write (streams/_publish.c), when it was built
     from . import _publish
 except ImportError:
     _publish = None
-if os.environ.get(NO_EXTENSION_ENV) or (_publish and _publish.SEM_T_SIZE != layout.SEM_T_SIZE):
+if os.environ.get(NO_EXTENSION_ENV, "0") not in ("", "0") or (
+        _publish and _publish.SEM_T_SIZE != layout.SEM_T_SIZE):
     _publish = None
 
 DEFAULT_MODE = 0o660
 RELINK_POLL_S = 0.2     # longest single semaphore wait before the reader checks for a new writer
 PERIOD_STEPS = 15       # frame steps whose median is an anticipating reader's writer period
 _NS = 1_000_000_000
+_U64 = 2**64 - 1
 _HEAD_SPINS = 20000     # reads of a header held mid-write before giving up and waiting instead
 _KEYWORD_READ_TRIES = 10000   # reads of a keyword slot that changed meanwhile before giving up
 
@@ -548,14 +550,15 @@ class Stream:
         times, ring index, cnt0, flag, posts (streams/_publish.c does the same in C)."""
         hB, hI, hQ, hq = self._hB, self._hI, self._hQ, self._hq
         ring = self.ring
-        hB[_WRITE] = 1
-        self._data[...] = arr
-        if ring:
+        if ring:   # the next position, worked out before the flag goes up (nothing fails after)
             index = hI[_CBINDEX] + 1
             cycle = hQ[_CBCYCLE]
             if index >= ring:
                 index = 0
-                cycle += 1
+                cycle = (cycle + 1) & _U64   # a corrupt CBcycle of 2**64 - 1 wraps, as in C
+        hB[_WRITE] = 1
+        self._data[...] = arr
+        if ring:
             self._cb_slots[index][...] = arr
             w = index * _MD_WORDS
             mdq = self._mdq
