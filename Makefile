@@ -9,11 +9,11 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(VENV)/.installed-run: pyproject.toml streams/_publish.c | $(BIN)/python
+$(VENV)/.installed-run: pyproject.toml streams/_fastpath.c | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[plot]"
 	touch $@
 
-$(VENV)/.installed-test: pyproject.toml streams/_publish.c | $(BIN)/python
+$(VENV)/.installed-test: pyproject.toml streams/_fastpath.c | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[test,plot]"
 	touch $@
 

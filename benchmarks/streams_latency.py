@@ -3,9 +3,9 @@
     python benchmarks/streams_latency.py [--frames 20000] [--rate 1000] [--rings 64,128,1024]
 
 1. Per-call costs, one process (min over repeats of many calls): Stream.write and its parts,
-   Reader.read of a frame already there and its parts, the semaphore calls. Stream.write
-   through its compiled publishing step (streams/_publish.c) and through the pure-Python one,
-   side by side, back to back and right after a 1 ms sleep, with their ratio.
+   Reader.read of a frame already there and its parts, the semaphore calls. Stream.write and
+   Reader.read through their compiled hot paths (streams/_fastpath.c) and through the
+   pure-Python ones, side by side, back to back and right after a 1 ms sleep, with the ratio.
 2. One-way latency, reader in another process, 64x64 float32 at ``--rate`` Hz: the writer
    stamps atime = CLOCK_REALTIME just before ``write``; the reader subtracts it from
    CLOCK_REALTIME when ``read`` returns. For the blocking reader and the spinning one, each next
@@ -16,8 +16,8 @@
    Each reader reports the CPU it used (process time / wall time), and how the latency splits
    at the frame's writetime (stamped inside ``write`` after both copies, just before cnt0 is
    bumped): the writer's own ``write`` up to it, then the hand-off to the reader's return.
-   Each stream run is made twice, one after the other, writing through the compiled step
-   and through the pure-Python one (``--write-paths``).
+   Each stream run is made twice, one after the other, writer and reader through the compiled
+   hot paths and through the pure-Python ones (``--paths``).
 3. Maximum sustained rate with one reader, per ring depth: a run passes when the reader got
    every frame written, in order (cnt0 + 1 each time) and lost none. The free-running writer is
    tried first; when it loses frames the rate is bisected between a passing and a failing one.
@@ -29,6 +29,7 @@
 The machine's load average is printed before every part (our own two processes add to it).
 """
 import argparse
+import contextlib
 import ctypes
 import datetime
 import json
@@ -105,9 +106,9 @@ def breakdown():
     print("Stream.write, 64x64 float32, ring 64, 10 semaphores:")
     at_cap = per_call("write(), every semaphore at the cap (nothing to post)",
                       lambda: s.write(frame))
-    against_python_write(s, at_cap, "back to back",
-                         lambda: per_call("  the same through the pure-Python publishing step",
-                                          lambda: s.write(frame)))
+    against_python(s, at_cap, "back to back",
+                   lambda: per_call("  the same through the pure-Python path",
+                                    lambda: s.write(frame)))
     per_call("  two 16 KB frame copies (data + ring slot)",
              lambda: (s._data.__setitem__(Ellipsis, frame),
                       s._cb_slots[1].__setitem__(Ellipsis, frame)))
@@ -129,7 +130,10 @@ def breakdown():
             s.write(frame)
         mine.flush()
 
-    per_call("read()", lambda: r.read(1.0, out=out), n=ring - 1, setup=fill_ring)
+    warm_read = per_call("read()", lambda: r.read(1.0, out=out), n=ring - 1, setup=fill_ring)
+    against_python(r._stream, warm_read, "back to back",
+                   lambda: per_call("  the same through the pure-Python path",
+                                    lambda: r.read(1.0, out=out), n=ring - 1, setup=fill_ring))
     per_call("  seqlock read of the head (write flag, cnt0, CBcycle, CBindex)", s._head)
     head = s._head()
     per_call("  _copy_slot: 16 KB copy, metadata, seqlock check, FrameInfo",
@@ -143,12 +147,14 @@ def breakdown():
           "woken reader pays):")
     r._next = s._head()[0] + 1
     cold_write = cold("write(), nothing to post", lambda: s.write(frame))
-    against_python_write(s, cold_write, "after a sleep",
-                         lambda: cold("  the same through the pure-Python publishing step",
-                                      lambda: s.write(frame)))
+    against_python(s, cold_write, "after a sleep",
+                   lambda: cold("  the same through the pure-Python path", lambda: s.write(frame)))
     cold("sem_post, nobody waiting", mine.post)
-    cold("read() of a frame written just before the sleep",
-         lambda: r.read(1.0, out=out), before=lambda: s.write(frame))
+    cold_read = cold("read() of a frame written just before the sleep",
+                     lambda: r.read(1.0, out=out), before=lambda: s.write(frame))
+    against_python(r._stream, cold_read, "after a sleep",
+                   lambda: cold("  the same through the pure-Python path",
+                                lambda: r.read(1.0, out=out), before=lambda: s.write(frame)))
     cold("an empty Python call", lambda: None)
     cold("time.clock_gettime_ns()", lambda: time.clock_gettime_ns(time.CLOCK_REALTIME))
     r.close()
@@ -156,16 +162,28 @@ def breakdown():
     os.unlink(s.path)
 
 
-def against_python_write(s: Stream, compiled_us: float, when: str, measure) -> None:
-    """When ``s`` writes through the extension: ``measure()`` (us) with it switched off, and
+@contextlib.contextmanager
+def python_paths(s: Stream):
+    """Stream ``s`` writing and reading through the pure-Python hot paths inside the block."""
+    fast = s._fast
+    read_paths = s.__dict__.pop("_head", None), s.__dict__.pop("_copy_slot", None)
+    s._fast = None
+    try:
+        yield
+    finally:
+        s._fast = fast
+        if fast is not None:
+            s._head, s._copy_slot = read_paths
+
+
+def against_python(s: Stream, compiled_us: float, when: str, measure) -> None:
+    """When ``s`` uses the extension: ``measure()`` (us) through the Python paths instead, and
     the ratio to ``compiled_us``."""
-    compiled = s._publisher
-    if compiled is None:
+    if s._fast is None:
         return
-    s._publisher = None
-    python_us = measure()
-    s._publisher = compiled
-    print(f"  => the compiled step is {python_us / compiled_us:.1f}x faster {when}")
+    with python_paths(s):
+        python_us = measure()
+    print(f"  => the compiled path is {python_us / compiled_us:.1f}x faster {when}")
 
 
 def cold(label: str, fn, samples: int = 1000, before=None) -> float:
@@ -214,10 +232,11 @@ def reader_main(name: str, frames: int, spin: float, anticipate: float, keep_lat
           flush=True)
 
 
-def start_reader(name, frames, spin, anticipate, keep_latency):
+def start_reader(name, frames, spin, anticipate, keep_latency, path="compiled"):
+    env = {**os.environ, stream_module.NO_EXTENSION_ENV: "1" if path == "python" else "0"}
     proc = subprocess.Popen([sys.executable, __file__, "--reader", name, str(frames), str(spin),
                              str(anticipate), str(int(keep_latency))], stdout=subprocess.PIPE,
-                            text=True)
+                            text=True, env=env)
     assert proc.stdout.readline().strip() == "ready"
     return proc
 
@@ -244,15 +263,15 @@ def pace(rate: float, seconds: float | None, frames: int, step):
 
 
 def run_stream(name, frames, rate, seconds, ring, spin, keep_latency, anticipate=0.0,
-               write_path="compiled"):
+               path="compiled"):
     """One writer here, one reader process; returns (written, elapsed s, reader's report).
 
-    ``write_path``: "compiled" writes through the extension when it is built, "python" through
-    the pure-Python publishing step."""
+    ``path``: "compiled": writer and reader use the extension when it is built; "python": both
+    run the pure-Python hot paths."""
     s = Stream.create(name, SHAPE, "float32", ring=ring)
-    if write_path == "python":
-        s._publisher = None
-    proc = start_reader(name, frames, spin, anticipate, keep_latency)
+    if path == "python":
+        s._fast = None
+    proc = start_reader(name, frames, spin, anticipate, keep_latency, path)
     frame = np.zeros(SHAPE, np.float32)
     clock = time.clock_gettime_ns
 
@@ -332,9 +351,9 @@ def run_floor(frames: int, rate: float, spin: bool, carry: bool = False):
     return np.frombuffer(b"".join(chunks), np.int64)
 
 
-def report_reader(written: int, got: dict, write_path: str) -> None:
+def report_reader(written: int, got: dict, path: str) -> None:
     """One latency run's line: frames received, lost, out of order, percentiles, reader CPU."""
-    print(f"  Stream -> Reader, {write_path} write, {got['n']} of {written} received, "
+    print(f"  Stream -> Reader, {path} paths, {got['n']} of {written} received, "
           f"{got['lost']} lost, "
           f"{got['disorder']} out of order:  {percentiles(got['lat_ns'])}  "
           f"reader CPU {got['cpu']:.0%}")
@@ -358,9 +377,9 @@ def latency(args):
         print(f"  the same carrying the frame (one copy in, one out), {carried.size} of "
               f"{args.floor_frames}:  {percentiles(carried)}")
         p50 = {}
-        for path in args.write_paths:
+        for path in args.paths:
             written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, spin,
-                                         True, write_path=path)
+                                         True, path=path)
             report_reader(written, got, path)
             if floor.size and carried.size and got["n"]:
                 p50[path] = np.median(got["lat_ns"])
@@ -370,9 +389,9 @@ def latency(args):
     print(f"\nlatency, {SHAPE[0]}x{SHAPE[1]} float32 at {args.rate:.0f} Hz, reader anticipating "
           f"(asleep until {args.anticipate * 1e6:g} us before each expected frame) ({load()}):")
     p50 = {}
-    for path in args.write_paths:
+    for path in args.paths:
         written, _, got = run_stream("bench_latency", args.frames, args.rate, None, 64, 0.0, True,
-                                     anticipate=args.anticipate, write_path=path)
+                                     anticipate=args.anticipate, path=path)
         report_reader(written, got, path)
         if got["n"]:
             p50[path] = np.median(got["lat_ns"])
@@ -380,9 +399,9 @@ def latency(args):
 
 
 def compare_paths(p50: dict) -> None:
-    """The ratio of the pure-Python write's p50 latency to the compiled one's, when both ran."""
+    """The ratio of the pure-Python paths' p50 latency to the compiled ones', when both ran."""
     if len(p50) == 2:
-        print(f"  p50 ratio python write / compiled write: {p50['python'] / p50['compiled']:.2f}")
+        print(f"  p50 ratio python / compiled paths: {p50['python'] / p50['compiled']:.2f}")
 
 
 # ---------------------------------------------------------------- 3. sustained rate
@@ -472,8 +491,8 @@ def main():
                    help="the rate trials' reader polls this long before blocking (s; 0: blocking)")
     p.add_argument("--rate-precision", type=float, default=0.05,
                    help="stop the rate bisection at this relative width")
-    p.add_argument("--write-paths", type=lambda t: t.split(","), default=None,
-                   help="comma list of the writer's publishing steps for the latency runs: "
+    p.add_argument("--paths", type=lambda t: t.split(","), default=None,
+                   help="comma list of hot paths (writer and reader) for the latency runs: "
                    "compiled,python (default: both when the extension is built, else python)")
     p.add_argument("--skip", default="", help="comma list of parts to skip: calls,latency,rate")
     p.add_argument("--fifo", type=int, default=0, metavar="PRIO",
@@ -481,11 +500,11 @@ def main():
                    "0: the normal scheduler). The writer stays normal: its busy-wait pacing "
                    "at SCHED_FIFO would trip the kernel's RT throttling")
     args = p.parse_args()
-    built = stream_module._publish is not None
-    if args.write_paths is None:
-        args.write_paths = ["compiled", "python"] if built else ["python"]
-    if "compiled" in args.write_paths and not built:
-        p.error("--write-paths compiled: streams._publish is not built "
+    built = stream_module._fastpath is not None
+    if args.paths is None:
+        args.paths = ["compiled", "python"] if built else ["python"]
+    if "compiled" in args.paths and not built:
+        p.error("--paths compiled: streams._fastpath is not built "
                 f"(or {stream_module.NO_EXTENSION_ENV} is set)")
     os.environ[FIFO_ENV] = str(args.fifo)
     if args.cpus:
@@ -500,7 +519,7 @@ def main():
           f"{os.cpu_count()} cpus ({platform.processor() or platform.machine()}), "
           f"Python {platform.python_version()}, numpy {np.__version__}, "
           f"semaphore counts read from memory: {semaphore.VALUE_WORD_IS_COUNT}, "
-          f"compiled write step built: {built}, "
+          f"compiled hot paths built: {built}, "
           f"readers {f'SCHED_FIFO {args.fifo}' if args.fifo else 'normal scheduling'}, "
           f"{f'writer/reader pinned to CPUs {args.cpus}' if args.cpus else 'not pinned'}, "
           f"streams in {os.environ['MILK_SHM_DIR']}; "

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ctypes
 import errno
 import fcntl
+import functools
 import math
 import mmap
 import os
@@ -24,20 +25,21 @@ from . import layout
 from .errors import NoFreeSemaphoreError, StreamChangedError, StreamError, StreamFormatError
 from .semaphore import InFileSemaphore, SemaphoreArray
 
-NO_EXTENSION_ENV = "RTFA_STREAMS_NO_EXTENSION"   # set (not "0"): write through pure Python
-try:   # the compiled publishing step of Stream.write (streams/_publish.c), when it was built
-    from . import _publish
+NO_EXTENSION_ENV = "RTFA_STREAMS_NO_EXTENSION"   # set (not "0"): pure Python hot paths
+try:   # the compiled hot paths of write and read (streams/_fastpath.c), when it was built
+    from . import _fastpath
 except ImportError:
-    _publish = None
+    _fastpath = None
 if os.environ.get(NO_EXTENSION_ENV, "0") not in ("", "0") or (
-        _publish and _publish.SEM_T_SIZE != layout.SEM_T_SIZE):
-    _publish = None
+        _fastpath and _fastpath.SEM_T_SIZE != layout.SEM_T_SIZE):
+    _fastpath = None
 
 DEFAULT_MODE = 0o660
 RELINK_POLL_S = 0.2     # longest single semaphore wait before the reader checks for a new writer
 PERIOD_STEPS = 15       # frame steps whose median is an anticipating reader's writer period
 _NS = 1_000_000_000
 _U64 = 2**64 - 1
+_I64 = 2**63 - 1
 _HEAD_SPINS = 20000     # reads of a header held mid-write before giving up and waiting instead
 _KEYWORD_READ_TRIES = 10000   # reads of a keyword slot that changed meanwhile before giving up
 
@@ -343,12 +345,14 @@ class Stream:
             self._sem_array = SemaphoreArray(views[0][sec.semaphores:sec.semaphores + sem_bytes],
                                              ctypes.addressof(self._base) + sec.semaphores, h.sem)
             self._sems = self._sem_array.sems
-            self._publisher = (_publisher(mm, sec, h, self._data.nbytes)
-                               if _publish and not readonly else None)
+            self._fast = (_fast_path(mm, sec, h, self._data.nbytes)
+                          if _fastpath and not readonly else None)
         else:
             from .legacy import open_named_semaphores
-            self._base = self._sem_array = self._publisher = None
+            self._base = self._sem_array = self._fast = None
             self._sems = open_named_semaphores(os.path.dirname(path), self.name, h.sem)
+        if self._fast is not None:   # the readers' hot path in C: these shadow the methods
+            self._head, self._copy_slot = self._fast.head, self._fast.copy_slot
 
     # ---------------------------------------------------------------- making and opening
     @classmethod
@@ -424,7 +428,8 @@ class Stream:
             if size <= layout.HEADER_SIZE:
                 raise StreamFormatError(f"{path}: file is {size} bytes, not more than the "
                                         f"{layout.HEADER_SIZE}-byte header: truncated")
-            mm = mmap.mmap(fd, size, access=mmap.ACCESS_COPY if readonly else mmap.ACCESS_DEFAULT)
+            access = mmap.ACCESS_COPY if readonly else mmap.ACCESS_DEFAULT
+            mm = mmap.mmap(fd, size, access=access)
             try:
                 version, sections = layout.validate_header(layout.Header.from_buffer_copy(mm), size, path)
             except BaseException:
@@ -439,9 +444,9 @@ class Stream:
         """Unmap the stream (the file stays)."""
         if self._mm is None:
             return
-        if self._publisher is not None:
-            self._publisher.release()
-        self._hdr = self._data = self._base = self._publisher = None
+        if self._fast is not None:
+            self._fast.release()
+        self._hdr = self._data = self._base = self._fast = None
         self._cb_slots = []
         self._read_pid = None
         self.keywords = None
@@ -512,7 +517,7 @@ class Stream:
 
         Every semaphore whose value is below 10 is posted and gets this PID in semWritePID
         (ImageStreamIO's rule), so C readers waiting on a fixed index are woken too. The frame
-        is checked here; the publishing steps run in C (streams/_publish.c) where the extension
+        is checked here; the publishing steps run in C (streams/_fastpath.c) where the extension
         was built, else the same steps in Python (``RTFA_STREAMS_NO_EXTENSION=1`` forces that).
 
         Parameters
@@ -537,17 +542,17 @@ class Stream:
             raise ValueError(f"stream '{self.name}': cnt0 must increase, it is {old_cnt0} "
                              f"and the next would be {new_cnt0} (at most 2**64 - 1)")
         a_sec, a_nsec = divmod(_now_ns() if atime is None else _time_to_ns(atime), _NS)
-        if self._publisher is None:
+        if self._fast is None:
             self._publish_python(arr, new_cnt0, a_sec, a_nsec)
             return new_cnt0
         if not arr.flags.c_contiguous:
             arr = np.ascontiguousarray(arr)
-        self._publisher.publish(arr, new_cnt0, a_sec, a_nsec, _pid)
+        self._fast.publish(arr, new_cnt0, a_sec, a_nsec, _pid)
         return new_cnt0
 
     def _publish_python(self, arr: np.ndarray, new_cnt0: int, a_sec: int, a_nsec: int) -> None:
         """The publishing step of ``write`` without the extension: flag, copies, metadata,
-        times, ring index, cnt0, flag, posts (streams/_publish.c does the same in C)."""
+        times, ring index, cnt0, flag, posts (streams/_fastpath.c does the same in C)."""
         hB, hI, hQ, hq = self._hB, self._hI, self._hQ, self._hq
         ring = self.ring
         if ring:   # the next position, worked out before the flag goes up (nothing fails after)
@@ -599,10 +604,12 @@ class Stream:
         return out, got
 
     def _head(self):
-        """Consistent (ring position, cnt0) of the newest frame, or None while mid-write.
+        """Consistent (ring position, cnt0) of the newest frame, or None while mid-write
+        (where the extension is built, its ``head`` does the same in C in place of this).
 
         A seqlock read: write flag clear, cnt0, the ring index, then the write flag and cnt0
-        again in that order (a flag cleared by the next frame's end shows as a new cnt0).
+        again in that order (a flag cleared by the next frame's end shows as a new cnt0). A
+        position beyond 2**63 - 1 (a corrupt CBcycle) raises StreamError.
         """
         hB, hI, hQ = self._hB, self._hI, self._hQ
         for _ in range(_HEAD_SPINS):
@@ -612,11 +619,15 @@ class Stream:
             cycle = hQ[_CBCYCLE]
             index = hI[_CBINDEX]
             if not hB[_WRITE] and hQ[_CNT0] == cnt:
-                return cycle * self.ring + index, cnt
+                position = cycle * self.ring + index
+                if position > _I64:
+                    _raise_position_error(self.name, cycle, self.ring, index)
+                return position, cnt
         return None
 
     def _copy_slot(self, position: int, out: np.ndarray, head) -> FrameInfo | None:
-        """Copy ring position ``position``; None when the writer touched the slot meanwhile.
+        """Copy ring position ``position``; None when the writer touched the slot meanwhile
+        (where the extension is built, its ``copy_slot`` does the same in C in place of this).
 
         ``head`` is the (position, cnt0) read just before. When the write flag is still clear
         and cnt0 unchanged after the copy, nothing was written meanwhile (seqlock); otherwise
@@ -693,12 +704,21 @@ def _output_buffer(stream: Stream, out: np.ndarray | None) -> np.ndarray:
     return out
 
 
-def _publisher(mm: mmap.mmap, sec: layout.Sections, h: layout.Header, frame_bytes: int):
-    """The extension's Publisher for a mapped 2.00 stream, given every offset it writes at."""
+def _raise_position_error(name: str, cycle: int, ring: int, index: int):
+    """Raise the StreamError of a ring position beyond 2**63 - 1 (both hot paths do)."""
+    raise StreamError(f"stream '{name}': ring position CBcycle x CBsize + CBindex = {cycle} x "
+                      f"{ring} + {index} is beyond 2**63 - 1: the header is corrupt")
+
+
+def _fast_path(mm: mmap.mmap, sec: layout.Sections, h: layout.Header, frame_bytes: int):
+    """The extension's FastPath for a mapped 2.00 stream, given every offset it uses and what
+    it returns (FrameInfo) or raises (a corrupt ring position)."""
     md = layout.CBFrameMD
-    return _publish.Publisher(
-        mm, frame_bytes=frame_bytes, ring=int(h.CBsize), nsem=int(h.sem),
-        sem_cap=layout.SEMAPHORE_MAXVAL, data=sec.data, cb_data=sec.cb_data,
+    name = h.name.decode("ascii", "replace")
+    return _fastpath.FastPath(
+        mm, frame_info=FrameInfo, bad_position=functools.partial(_raise_position_error, name),
+        frame_bytes=frame_bytes, ring=int(h.CBsize), nsem=int(h.sem),
+        sem_cap=layout.SEMAPHORE_MAXVAL, head_spins=_HEAD_SPINS, data=sec.data, cb_data=sec.cb_data,
         cb_metadata=sec.cb_metadata, md_size=layout.CBFRAMEMD_SIZE, md_cnt0=md.cnt0.offset,
         md_cnt1=md.cnt1.offset, md_atime=md.atime.offset, md_writetime=md.writetime.offset,
         write=_H.write.offset, cnt0=_H.cnt0.offset, cnt1=_H.cnt1.offset,

@@ -39,16 +39,18 @@ def expect_line():
     return check
 
 
-@pytest.fixture(params=["compiled", "python"])
-def write_path(request, monkeypatch):
-    """Run the test once with Stream.write's compiled publishing step (streams/_publish.c) and
-    once with the pure-Python one, here and in the helper processes it starts."""
+@pytest.fixture(params=["compiled", "python"], autouse=True)
+def code_path(request, monkeypatch):
+    """Run every stream test twice: with the compiled hot paths of write and read
+    (streams/_fastpath.c) and with the pure-Python ones, here and in the helper processes."""
+    if request.param == "python" and request.node.get_closest_marker("extension_api"):
+        pytest.skip("calls the extension itself (or compares it with the Python path)")
     if request.param == "compiled":
-        if stream_module._publish is None:
-            pytest.skip("streams._publish is not built here (no C compiler or Python headers "
+        if stream_module._fastpath is None:
+            pytest.skip("streams._fastpath is not built here (no C compiler or Python headers "
                         f"at install) or {stream_module.NO_EXTENSION_ENV} is set")
         monkeypatch.delenv(stream_module.NO_EXTENSION_ENV, raising=False)
     else:
-        monkeypatch.setattr(stream_module, "_publish", None)
+        monkeypatch.setattr(stream_module, "_fastpath", None)
         monkeypatch.setenv(stream_module.NO_EXTENSION_ENV, "1")
     return request.param

@@ -61,8 +61,7 @@ def test_anticipating_reader_gets_every_frame_and_sleeps_between_them(shm, spawn
 
 
 @pytest.mark.timeout(60)
-def test_paused_reader_loses_nothing_within_ring_and_counts_loss_beyond(
-        shm, spawn, expect_line, write_path):
+def test_paused_reader_loses_nothing_within_ring_and_counts_loss_beyond(shm, spawn, expect_line):
     ring = 64
     s = Stream.create("pause", shape=(64, 64), ring=ring)
     r = s.reader()
@@ -86,7 +85,7 @@ def test_paused_reader_loses_nothing_within_ring_and_counts_loss_beyond(
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("ring", [0, 2, 8])
-def test_no_torn_frame_under_a_stress_writer(shm, spawn, expect_line, ring, write_path):
+def test_no_torn_frame_under_a_stress_writer(shm, spawn, expect_line, ring):
     Stream.create("stress", shape=(256, 256), dtype="float64", ring=ring).close()
     readers = [spawn("reader", "stress", "--count", 10**9, "--timeout", 1, "--max-seconds", 2)
                for _ in range(2)]
@@ -106,7 +105,7 @@ def test_no_torn_frame_under_a_stress_writer(shm, spawn, expect_line, ring, writ
 
 
 @pytest.mark.timeout(60)
-def test_readers_relink_after_writer_sigkill_and_restart(shm, spawn, expect_line, write_path):
+def test_readers_relink_after_writer_sigkill_and_restart(shm, spawn, expect_line):
     Stream.create("cam", shape=(32, 32), ring=64).close()
     readers = [spawn("reader", "cam", "--count", 10**9, "--timeout", 1,
                      "--until-relinked-count", 300, "--max-seconds", 30) for _ in range(2)]

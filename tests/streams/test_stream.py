@@ -61,7 +61,7 @@ def test_read_into_caller_buffer(shm):
     s.close()
 
 
-def test_ring_lossless_within_depth_and_exact_loss_beyond(shm, write_path):
+def test_ring_lossless_within_depth_and_exact_loss_beyond(shm):
     ring = 16
     s = Stream.create("ring", shape=(4, 4), ring=ring)
     r = s.reader()
@@ -79,7 +79,7 @@ def test_ring_lossless_within_depth_and_exact_loss_beyond(shm, write_path):
     s.close()
 
 
-def test_explicit_cnt0_is_carried(shm, write_path):
+def test_explicit_cnt0_is_carried(shm):
     s = Stream.create("hw", shape=(2, 2), ring=8)
     r = s.reader()
     s.write(frame((2, 2), 0), cnt0=1000)
@@ -116,7 +116,7 @@ def test_no_ring_stream_sees_newest_and_counts_jumps(shm):
     s.close()
 
 
-def test_bad_write_leaves_stream_unchanged(shm, write_path):
+def test_bad_write_leaves_stream_unchanged(shm):
     s = Stream.create("strict", shape=(4, 6), dtype="float32", ring=4)
     s.write(frame((4, 6), 1.0))
     before = open(s.path, "rb").read()
@@ -378,11 +378,11 @@ def test_timeout_waits_as_long_as_asked(shm):
     s.close()
 
 
-@pytest.mark.parametrize("write_path, value_word",
+@pytest.mark.parametrize("code_path, value_word",
                          [("python", True), ("python", False), ("compiled", False)],
                          ids=["python-count-from-memory", "python-sem_getvalue", "compiled"],
-                         indirect=["write_path"])
-def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, write_path, value_word):
+                         indirect=["code_path"])
+def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, code_path, value_word):
     """ImageStreamIO's rule: each write posts every semaphore whose value is below 10 and puts
     the writer's PID in its semWritePID; one at the cap is not posted. A C reader waiting on a
     fixed index it never claimed is woken too. (The Python path reads the counts from memory or
@@ -392,7 +392,7 @@ def test_writer_posts_every_semaphore_below_the_cap(shm, monkeypatch, write_path
     monkeypatch.setattr(semaphore, "VALUE_WORD_IS_COUNT", value_word)
     s = Stream.create("posts", shape=(2,), semaphores=3)
     assert (s._sem_array._words is not None) == value_word      # the path this case names
-    assert (s._publisher is not None) == (write_path == "compiled")
+    assert (s._fast is not None) == (code_path == "compiled")
     r = s.reader()
     zeros = np.zeros(2, np.float32)
     for k in range(1, 13):
@@ -525,7 +525,7 @@ def test_a_slot_named_by_a_reused_pid_is_free(shm):
     s.close()
 
 
-def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm, write_path):
+def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm):
     s = Stream.create("forked", shape=(2,), semaphores=2)
     pid = os.fork()
     if pid == 0:
@@ -538,7 +538,7 @@ def test_a_forked_writer_puts_its_own_pid_in_semwritepid(shm, write_path):
     s.close()
 
 
-def test_writing_a_closed_stream_says_it_is_closed(shm, write_path):
+def test_writing_a_closed_stream_says_it_is_closed(shm):
     s = Stream.create("shut", shape=(2, 2), ring=4)
     s.close()
     with pytest.raises(StreamError, match="stream 'shut' is closed"):
@@ -570,5 +570,17 @@ def test_a_read_only_view_follows_the_writer_and_cannot_change_the_file(shm):
     assert [r.read(1.0)[1].cnt0 for _ in range(3)] == [1, 2, 3]   # the real reader: all there
     assert view.latest()[1].cnt0 == 3
     view.close()
+    r.close()
+    s.close()
+
+
+def test_a_corrupt_ring_position_is_named_not_read(shm):
+    s = Stream.create("corrupt", shape=(2,), ring=4)
+    r = s.reader()
+    s._hdr.CBcycle = 2**62                       # x 4 frames: beyond 2**63 - 1
+    with pytest.raises(StreamError, match=r"corrupt.*ring position CBcycle x CBsize \+ CBindex "
+                                          r"= 4611686018427387904 x 4 \+ 0 is beyond"):
+        r.read(0.2)
+    s._hdr.CBcycle = 0
     r.close()
     s.close()

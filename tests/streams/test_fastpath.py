@@ -1,4 +1,4 @@
-"""The compiled publishing step of Stream.write (streams/_publish.c) against the Python one."""
+"""The compiled hot paths of Stream (streams/_fastpath.c) against the Python ones."""
 import mmap
 import os
 import subprocess
@@ -11,10 +11,16 @@ import pytest
 from streams import Stream, layout
 from streams import stream as stream_module
 
-needs_extension = pytest.mark.skipif(
-    stream_module._publish is None,
-    reason="streams._publish is not built here (no C compiler or Python headers at install) "
+_not_built = pytest.mark.skipif(
+    stream_module._fastpath is None,
+    reason="streams._fastpath is not built here (no C compiler or Python headers at install) "
            f"or {stream_module.NO_EXTENSION_ENV} is set")
+
+
+def needs_extension(test):
+    """A test of the extension's own API: skipped where it is not built, run once (the
+    directory's code_path fixture runs the other stream tests on both paths)."""
+    return _not_built(pytest.mark.extension_api(test))
 
 
 def _write_sequence(ring: int, position=None) -> bytes:
@@ -24,10 +30,10 @@ def _write_sequence(ring: int, position=None) -> bytes:
     last-access times and every writetime. ``position``: a (CBindex, CBcycle) to start from, as
     a foreign or corrupt header may hold."""
     s = Stream.create("twin", shape=(3, 5), dtype="int16", ring=ring, semaphores=3)
+    s.keywords["EXPTIME"] = 0.001
+    r = s.reader()                               # (made first: it reads the ring position)
     if position is not None:
         s._hdr.CBindex, s._hdr.CBcycle = position
-    s.keywords["EXPTIME"] = 0.001
-    r = s.reader()
     s._sems[2].flush()                           # one never-claimed slot, at 0 instead of 10
     s._hdr.cnt1 = 7                              # copied into each ring slot's metadata
     for k in range(1, 12):
@@ -52,7 +58,7 @@ def _write_sequence(ring: int, position=None) -> bytes:
                          ids=["no-ring", "ring", "CBindex-2**32-1", "CBcycle-2**64-1"])
 def test_compiled_and_python_writes_leave_the_same_bytes(shm, monkeypatch, ring, position):
     compiled = _write_sequence(ring, position)
-    monkeypatch.setattr(stream_module, "_publish", None)
+    monkeypatch.setattr(stream_module, "_fastpath", None)
     python = _write_sequence(ring, position)
     assert compiled == python
     s = Stream.open("twin")                      # and the result is a valid stream
@@ -61,7 +67,7 @@ def test_compiled_and_python_writes_leave_the_same_bytes(shm, monkeypatch, ring,
     s.close()
 
 
-def test_writes_are_stamped_with_the_realtime_clock(shm, write_path):
+def test_writes_are_stamped_with_the_realtime_clock(shm):
     """atime as given, writetime CLOCK_REALTIME at the write, in the header and the ring slot."""
     s = Stream.create("clock", shape=(2,), ring=2)
     r = s.reader()
@@ -78,7 +84,7 @@ def test_writes_are_stamped_with_the_realtime_clock(shm, write_path):
     s.close()
 
 
-def test_writing_holds_no_reference_to_the_frame(shm, write_path):
+def test_writing_holds_no_reference_to_the_frame(shm):
     s = Stream.create("refs", shape=(8,), ring=2)
     f = np.zeros(8, np.float32)
     held = sys.getrefcount(f)
@@ -91,7 +97,7 @@ def test_writing_holds_no_reference_to_the_frame(shm, write_path):
 @needs_extension
 def test_a_non_contiguous_frame_is_written_by_value(shm):
     s = Stream.create("strided", shape=(4, 6), dtype="float64", ring=2)
-    assert s._publisher is not None
+    assert s._fast is not None
     r = s.reader()
     source = np.arange(24.0).reshape(6, 4)
     s.write(source.T)                            # a transposed view: not C-contiguous
@@ -101,7 +107,7 @@ def test_a_non_contiguous_frame_is_written_by_value(shm):
     s.close()
 
 
-def test_closing_a_stream_unmaps_it(shm, write_path):
+def test_closing_a_stream_unmaps_it(shm):
     """The publisher's hold on the mapping is dropped first, so close() really unmaps."""
     s = Stream.create("shut", shape=(8,), ring=4)
     s.write(np.ones(8, np.float32))
@@ -110,7 +116,8 @@ def test_closing_a_stream_unmaps_it(shm, write_path):
     assert mm.closed
 
 
-_FITS = dict(frame_bytes=64, ring=2, nsem=2, sem_cap=10, data=1024, cb_data=2048,
+_FITS = dict(frame_info=stream_module.FrameInfo, bad_position=print, head_spins=100,
+             frame_bytes=64, ring=2, nsem=2, sem_cap=10, data=1024, cb_data=2048,
              cb_metadata=512, md_size=48, md_cnt0=0, md_cnt1=8, md_atime=16, md_writetime=32,
              write=288, cnt0=264, cnt1=272, CBindex=296, CBcycle=304, atime=184, writetime=200,
              semaphores=3072, sem_write_pid=3200)   # offsets that fit a 4096-byte mapping
@@ -129,16 +136,16 @@ _FITS = dict(frame_bytes=64, ring=2, nsem=2, sem_cap=10, data=1024, cb_data=2048
 def test_the_publisher_refuses_offsets_outside_the_mapping(field, bad, named):
     mapping = mmap.mmap(-1, 4096)
     with pytest.raises(ValueError, match=named):
-        stream_module._publish.Publisher(mapping, **{**_FITS, field: bad})
+        stream_module._fastpath.FastPath(mapping, **{**_FITS, field: bad})
     mapping.close()                                # the refused Publisher holds nothing
 
 
 @needs_extension
 def test_the_publisher_is_safe_against_misuse():
     mapping = mmap.mmap(-1, 4096)
-    publisher = stream_module._publish.Publisher(mapping, **_FITS)
+    publisher = stream_module._fastpath.FastPath(mapping, **_FITS)
     with pytest.raises(BufferError):               # a read-only buffer cannot be a stream
-        stream_module._publish.Publisher(b"\0" * 4096, **_FITS)
+        stream_module._fastpath.FastPath(b"\0" * 4096, **_FITS)
     with pytest.raises(ValueError, match="frame has 32 bytes, the stream's frames 64"):
         publisher.publish(np.zeros(8, np.float32), 1, 0, 0, os.getpid())
     other = mmap.mmap(-1, 4096)
@@ -159,7 +166,7 @@ def test_the_publisher_is_safe_against_misuse():
 
 def test_the_environment_variable_selects_the_python_path(shm):
     check = ("import streams.stream as s; "
-             "print(s._publish is None, s.Stream.create('envpath', (2,))._publisher is None)")
+             "print(s._fastpath is None, s.Stream.create('envpath', (2,))._fast is None)")
     env = {**os.environ, stream_module.NO_EXTENSION_ENV: "1"}
     out = subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True,
                          check=True).stdout.split()
