@@ -26,7 +26,7 @@
 #define LOAD_FENCE() __atomic_thread_fence(__ATOMIC_ACQUIRE)
 
 typedef struct {        /* sizes and byte offsets in the mapping, checked against it once */
-    Py_ssize_t frame_bytes, ring, nsem, sem_cap, head_spins;
+    Py_ssize_t frame_bytes, ring, nsem, sem_cap, head_wait_ns;
     Py_ssize_t data, cb_data, cb_metadata, md_size, md_cnt0, md_cnt1, md_atime, md_writetime;
     Py_ssize_t h_write, h_cnt0, h_cnt1, h_cbindex, h_cbcycle, h_atime, h_writetime;
     Py_ssize_t semaphores, sem_write_pid;
@@ -37,11 +37,42 @@ typedef struct {
     Py_buffer mapping;   /* a writable export of the stream's mmap, held while in use */
     int held;
     Layout at;
+    PyObject *name;           /* the stream's name, for messages */
     PyObject *frame_info;     /* streams.stream.FrameInfo, what copy_slot returns */
     PyObject *bad_position;   /* raises the StreamError of a ring position beyond 2**63 - 1 */
 } FastPath;
 
 #define AT(type, offset) ((type *)(base + (offset)))
+
+static PyObject *StreamError;   /* streams.errors.StreamError */
+
+/* A 128-bit integer as a Python int (exact). */
+static PyObject *
+int128_value(__int128 v)
+{
+    if (v >= INT64_MIN && v <= INT64_MAX)
+        return PyLong_FromLongLong((long long)v);
+    if (v > 0 && v <= (__int128)UINT64_MAX)
+        return PyLong_FromUnsignedLongLong((unsigned long long)v);
+    int negative = v < 0;
+    unsigned __int128 m = negative ? (unsigned __int128)(-(v + 1)) + 1 : (unsigned __int128)v;
+    PyObject *high = PyLong_FromUnsignedLongLong((unsigned long long)(m >> 64));
+    PyObject *low = PyLong_FromUnsignedLongLong((unsigned long long)m);
+    PyObject *shift = PyLong_FromLong(64), *shifted = NULL, *sum = NULL, *result = NULL;
+    if (high && low && shift && (shifted = PyNumber_Lshift(high, shift))
+            && (sum = PyNumber_Or(shifted, low)))
+        result = negative ? PyNumber_Negative(sum) : (Py_INCREF(sum), sum);
+    Py_XDECREF(high); Py_XDECREF(low); Py_XDECREF(shift); Py_XDECREF(shifted); Py_XDECREF(sum);
+    return result;
+}
+
+static int64_t
+monotonic_ns(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (int64_t)t.tv_sec * 1000000000 + t.tv_nsec;
+}
 
 static PyObject *
 FastPath_publish(FastPath *self, PyObject *const *args, Py_ssize_t nargs)
@@ -63,7 +94,7 @@ FastPath_publish(FastPath *self, PyObject *const *args, Py_ssize_t nargs)
     const Layout *at = &self->at;
     if (!self->held || frame.len != at->frame_bytes) {
         if (!self->held)
-            PyErr_SetString(PyExc_ValueError, "the stream's mapping was released (stream closed)");
+            PyErr_Format(StreamError, "stream '%U' is closed", self->name);
         else
             PyErr_Format(PyExc_ValueError, "frame has %zd bytes, the stream's frames %zd",
                          frame.len, at->frame_bytes);
@@ -126,7 +157,7 @@ FastPath_publish(FastPath *self, PyObject *const *args, Py_ssize_t nargs)
 
 
 /* The newest frame's ring position and cnt0 (a seqlock read, as Stream._head): 1 when read,
-   0 while the write flag stays up for head_spins reads, -1 with the error set when the position
+   0 when the header stays mid-write for head_wait_ns, -1 with the error set when the position
    is beyond 2**63 - 1 (a corrupt CBcycle). */
 static int
 read_head(FastPath *self, uint64_t *position, uint64_t *cnt0)
@@ -135,16 +166,28 @@ read_head(FastPath *self, uint64_t *position, uint64_t *cnt0)
     const char *base = self->mapping.buf;
     const volatile uint8_t *flag = (const volatile uint8_t *)(base + at->h_write);
     const volatile uint64_t *counter = (const volatile uint64_t *)(base + at->h_cnt0);
-    for (Py_ssize_t i = 0; i < at->head_spins; i++) {
-        if (*flag)
+    int64_t deadline = 0;
+    for (unsigned tries = 0;; tries++) {
+        uint64_t cnt = 0, cycle = 0, index = 0;
+        int consistent = !*flag;
+        if (consistent) {
+            LOAD_FENCE();
+            cnt = *counter;
+            cycle = *(const volatile uint64_t *)(base + at->h_cbcycle);
+            index = *(const volatile uint32_t *)(base + at->h_cbindex);
+            LOAD_FENCE();
+            consistent = !*flag && *counter == cnt;
+        }
+        if (!consistent) {   /* mid-write: look again, for at most head_wait_ns */
+            if (tries % 64 == 0) {
+                int64_t now = monotonic_ns();
+                if (!deadline)
+                    deadline = now + at->head_wait_ns;
+                else if (now > deadline)
+                    return 0;
+            }
             continue;
-        LOAD_FENCE();
-        uint64_t cnt = *counter;
-        uint64_t cycle = *(const volatile uint64_t *)(base + at->h_cbcycle);
-        uint64_t index = *(const volatile uint32_t *)(base + at->h_cbindex);
-        LOAD_FENCE();
-        if (*flag || *counter != cnt)
-            continue;
+        }
         uint64_t pos;
         if (__builtin_mul_overflow(cycle, (uint64_t)at->ring, &pos)
                 || __builtin_add_overflow(pos, index, &pos) || pos > INT64_MAX) {
@@ -160,14 +203,13 @@ read_head(FastPath *self, uint64_t *position, uint64_t *cnt0)
         *cnt0 = cnt;
         return 1;
     }
-    return 0;
 }
 
 static PyObject *
 FastPath_head(FastPath *self, PyObject *Py_UNUSED(ignored))
 {
     if (!self->held) {
-        PyErr_SetString(PyExc_ValueError, "the stream's mapping was released (stream closed)");
+        PyErr_Format(StreamError, "stream '%U' is closed", self->name);
         return NULL;
     }
     uint64_t position, cnt0;
@@ -215,7 +257,7 @@ FastPath_copy_slot(FastPath *self, PyObject *const *args, Py_ssize_t nargs)
     if (!self->held || out.len != at->frame_bytes || at->ring == 0 || position > INT64_MAX
             || head_position > INT64_MAX) {
         if (!self->held)
-            PyErr_SetString(PyExc_ValueError, "the stream's mapping was released (stream closed)");
+            PyErr_Format(StreamError, "stream '%U' is closed", self->name);
         else
             PyErr_Format(PyExc_ValueError, "copy_slot: out has %zd bytes (frames %zd), ring %zd, "
                          "positions %llu / %llu (at most 2**63 - 1)", out.len, at->frame_bytes,
@@ -263,8 +305,8 @@ FastPath_copy_slot(FastPath *self, PyObject *const *args, Py_ssize_t nargs)
     }
     PyObject *fields[3];
     if (cnt == 0)   /* a C writer that does not fill the ring metadata */
-        fields[0] = PyLong_FromLongLong(
-            (long long)((__int128)head_cnt0 - ((__int128)head_position - (__int128)position)));
+        fields[0] = int128_value((__int128)head_cnt0
+                                 - ((__int128)head_position - (__int128)position));
     else
         fields[0] = PyLong_FromUnsignedLongLong(cnt);
     fields[1] = ns_value(a_sec, a_nsec);
@@ -302,15 +344,15 @@ static int
 FastPath_init(FastPath *self, PyObject *args, PyObject *kwargs)
 {
     static char *names[] = {
-        "mapping", "frame_info", "bad_position", "frame_bytes", "ring", "nsem", "sem_cap",
-        "head_spins", "data", "cb_data", "cb_metadata",
+        "mapping", "name", "frame_info", "bad_position", "frame_bytes", "ring", "nsem", "sem_cap",
+        "head_wait_ns", "data", "cb_data", "cb_metadata",
         "md_size", "md_cnt0", "md_cnt1", "md_atime", "md_writetime", "write", "cnt0", "cnt1",
         "CBindex", "CBcycle", "atime", "writetime", "semaphores", "sem_write_pid", NULL};
-    PyObject *mapping, *frame_info, *bad_position;
+    PyObject *mapping, *name, *frame_info, *bad_position;
     Layout at;   /* parsed and checked here; the FastPath takes it only when all is well */
     if (!PyArg_ParseTupleAndKeywords(
-            args, kwargs, "O$OOnnnnnnnnnnnnnnnnnnnnnn", names, &mapping, &frame_info,
-            &bad_position, &at.frame_bytes, &at.ring, &at.nsem, &at.sem_cap, &at.head_spins,
+            args, kwargs, "O$UOOnnnnnnnnnnnnnnnnnnnnnn", names, &mapping, &name, &frame_info,
+            &bad_position, &at.frame_bytes, &at.ring, &at.nsem, &at.sem_cap, &at.head_wait_ns,
             &at.data, &at.cb_data, &at.cb_metadata, &at.md_size, &at.md_cnt0, &at.md_cnt1, &at.md_atime, &at.md_writetime, &at.h_write,
             &at.h_cnt0, &at.h_cnt1, &at.h_cbindex, &at.h_cbcycle, &at.h_atime, &at.h_writetime,
             &at.semaphores, &at.sem_write_pid))
@@ -321,7 +363,7 @@ FastPath_init(FastPath *self, PyObject *args, PyObject *kwargs)
     Py_ssize_t n = view.len;
     Py_ssize_t ring = at.ring;
     int ok = at.frame_bytes > 0 && ring >= 0 && ring <= UINT32_MAX && at.nsem >= 0
-        && at.head_spins > 0
+        && at.head_wait_ns > 0
         && fits(at.data, at.frame_bytes, 1, n, "data")
         && fits(at.h_write, 1, 1, n, "write flag")
         && fits(at.h_cnt0, 8, 8, n, "cnt0") && fits(at.h_cnt1, 8, 8, n, "cnt1")
@@ -342,7 +384,7 @@ FastPath_init(FastPath *self, PyObject *args, PyObject *kwargs)
     }
     if (!ok) {
         if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_ValueError, "frame_bytes, ring, nsem or head_spins out of range");
+            PyErr_SetString(PyExc_ValueError, "frame_bytes, ring, nsem or head_wait_ns out of range");
         PyBuffer_Release(&view);
         return -1;
     }
@@ -356,8 +398,10 @@ FastPath_init(FastPath *self, PyObject *args, PyObject *kwargs)
     self->mapping = view;
     self->held = 1;
     self->at = at;
+    Py_INCREF(name);
     Py_INCREF(frame_info);
     Py_INCREF(bad_position);
+    Py_XSETREF(self->name, name);
     Py_XSETREF(self->frame_info, frame_info);
     Py_XSETREF(self->bad_position, bad_position);
     return 0;
@@ -368,6 +412,7 @@ FastPath_dealloc(FastPath *self)
 {
     if (self->held)
         PyBuffer_Release(&self->mapping);
+    Py_XDECREF(self->name);
     Py_XDECREF(self->frame_info);
     Py_XDECREF(self->bad_position);
     Py_TYPE(self)->tp_free((PyObject *)self);
@@ -405,6 +450,13 @@ static struct PyModuleDef fastpath_module = {
 PyMODINIT_FUNC
 PyInit__fastpath(void)
 {
+    PyObject *errors = PyImport_ImportModule("streams.errors");
+    if (errors == NULL)
+        return NULL;
+    StreamError = PyObject_GetAttrString(errors, "StreamError");
+    Py_DECREF(errors);
+    if (StreamError == NULL)
+        return NULL;
     if (PyType_Ready(&FastPathType) < 0)
         return NULL;
     PyObject *module = PyModule_Create(&fastpath_module);

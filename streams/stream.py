@@ -40,7 +40,7 @@ PERIOD_STEPS = 15       # frame steps whose median is an anticipating reader's w
 _NS = 1_000_000_000
 _U64 = 2**64 - 1
 _I64 = 2**63 - 1
-_HEAD_SPINS = 20000     # reads of a header held mid-write before giving up and waiting instead
+_HEAD_WAIT_NS = 1_000_000   # a header held mid-write this long: give up, wait on the semaphore
 _KEYWORD_READ_TRIES = 10000   # reads of a keyword slot that changed meanwhile before giving up
 
 # Indices of the header fields the hot paths touch, in views of the mapping cast to bytes ('B'),
@@ -608,22 +608,29 @@ class Stream:
         (where the extension is built, its ``head`` does the same in C in place of this).
 
         A seqlock read: write flag clear, cnt0, the ring index, then the write flag and cnt0
-        again in that order (a flag cleared by the next frame's end shows as a new cnt0). A
-        position beyond 2**63 - 1 (a corrupt CBcycle) raises StreamError.
+        again in that order (a flag cleared by the next frame's end shows as a new cnt0),
+        retried for up to 1 ms while the header is mid-write. A position beyond 2**63 - 1 (a
+        corrupt CBcycle) raises StreamError, and so does a closed stream.
         """
         hB, hI, hQ = self._hB, self._hI, self._hQ
-        for _ in range(_HEAD_SPINS):
-            if hB[_WRITE]:
-                continue
-            cnt = hQ[_CNT0]
-            cycle = hQ[_CBCYCLE]
-            index = hI[_CBINDEX]
-            if not hB[_WRITE] and hQ[_CNT0] == cnt:
-                position = cycle * self.ring + index
-                if position > _I64:
-                    _raise_position_error(self.name, cycle, self.ring, index)
-                return position, cnt
-        return None
+        if hB is None:
+            raise StreamError(f"stream '{self.name}' is closed")
+        deadline = 0
+        while True:
+            if not hB[_WRITE]:
+                cnt = hQ[_CNT0]
+                cycle = hQ[_CBCYCLE]
+                index = hI[_CBINDEX]
+                if not hB[_WRITE] and hQ[_CNT0] == cnt:
+                    position = cycle * self.ring + index
+                    if position > _I64:
+                        _raise_position_error(self.name, cycle, self.ring, index)
+                    return position, cnt
+            now = time.monotonic_ns()              # mid-write: look again for _HEAD_WAIT_NS
+            if not deadline:
+                deadline = now + _HEAD_WAIT_NS
+            elif now > deadline:
+                return None
 
     def _copy_slot(self, position: int, out: np.ndarray, head) -> FrameInfo | None:
         """Copy ring position ``position``; None when the writer touched the slot meanwhile
@@ -633,6 +640,8 @@ class Stream:
         and cnt0 unchanged after the copy, nothing was written meanwhile (seqlock); otherwise
         the copy stands only if the slot's cnt0 did not change and the ring has not come round.
         """
+        if self._mdQ is None:
+            raise StreamError(f"stream '{self.name}' is closed")
         slot = position % self.ring
         w = slot * _MD_WORDS
         mdQ, mdq, hQ, hq = self._mdQ, self._mdq, self._hQ, self._hq
@@ -716,9 +725,9 @@ def _fast_path(mm: mmap.mmap, sec: layout.Sections, h: layout.Header, frame_byte
     md = layout.CBFrameMD
     name = h.name.decode("ascii", "replace")
     return _fastpath.FastPath(
-        mm, frame_info=FrameInfo, bad_position=functools.partial(_raise_position_error, name),
+        mm, name=name, frame_info=FrameInfo, bad_position=functools.partial(_raise_position_error, name),
         frame_bytes=frame_bytes, ring=int(h.CBsize), nsem=int(h.sem),
-        sem_cap=layout.SEMAPHORE_MAXVAL, head_spins=_HEAD_SPINS, data=sec.data, cb_data=sec.cb_data,
+        sem_cap=layout.SEMAPHORE_MAXVAL, head_wait_ns=_HEAD_WAIT_NS, data=sec.data, cb_data=sec.cb_data,
         cb_metadata=sec.cb_metadata, md_size=layout.CBFRAMEMD_SIZE, md_cnt0=md.cnt0.offset,
         md_cnt1=md.cnt1.offset, md_atime=md.atime.offset, md_writetime=md.writetime.offset,
         write=_H.write.offset, cnt0=_H.cnt0.offset, cnt1=_H.cnt1.offset,

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from streams import Stream, layout
+from streams import Stream, StreamError, layout
 from streams import stream as stream_module
 
 _not_built = pytest.mark.skipif(
@@ -116,8 +116,8 @@ def test_closing_a_stream_unmaps_it(shm):
     assert mm.closed
 
 
-_FITS = dict(frame_info=stream_module.FrameInfo, bad_position=print, head_spins=100,
-             frame_bytes=64, ring=2, nsem=2, sem_cap=10, data=1024, cb_data=2048,
+_FITS = dict(name="fits", frame_info=stream_module.FrameInfo, bad_position=print,
+             head_wait_ns=1000, frame_bytes=64, ring=2, nsem=2, sem_cap=10, data=1024, cb_data=2048,
              cb_metadata=512, md_size=48, md_cnt0=0, md_cnt1=8, md_atime=16, md_writetime=32,
              write=288, cnt0=264, cnt1=272, CBindex=296, CBcycle=304, atime=184, writetime=200,
              semaphores=3072, sem_write_pid=3200)   # offsets that fit a 4096-byte mapping
@@ -159,7 +159,7 @@ def test_the_publisher_is_safe_against_misuse():
         def __index__(self):
             publisher.release()
             return 0
-    with pytest.raises(ValueError, match="released"):
+    with pytest.raises(StreamError, match="stream 'fits' is closed"):
         publisher.publish(np.zeros(16, np.float32), 2, ReleasesTheMapping(), 0, os.getpid())
     mapping.close()                                # nothing holds it any more
 

@@ -574,13 +574,92 @@ def test_a_read_only_view_follows_the_writer_and_cannot_change_the_file(shm):
     s.close()
 
 
-def test_a_corrupt_ring_position_is_named_not_read(shm):
+@pytest.mark.parametrize("cycle", [2**61, 2**62], ids=["2**63", "beyond-2**64"])
+def test_a_corrupt_ring_position_is_named_not_read(shm, cycle):
     s = Stream.create("corrupt", shape=(2,), ring=4)
     r = s.reader()
-    s._hdr.CBcycle = 2**62                       # x 4 frames: beyond 2**63 - 1
-    with pytest.raises(StreamError, match=r"corrupt.*ring position CBcycle x CBsize \+ CBindex "
-                                          r"= 4611686018427387904 x 4 \+ 0 is beyond"):
+    s._hdr.CBcycle = cycle                       # x 4 frames: 2**63, or past 64 bits
+    with pytest.raises(StreamError, match=rf"stream 'corrupt': ring position CBcycle x CBsize "
+                                          rf"\+ CBindex = {cycle} x 4 \+ 0 is beyond"):
         r.read(0.2)
     s._hdr.CBcycle = 0
+    r.close()
+    s.close()
+
+
+def test_ring_reads_take_exact_counters_and_times_at_their_limits(shm):
+    """cnt0 near 2**64 inferred for a slot a C writer left without metadata, and times far from
+    now, come back exactly (no 64-bit wrap)."""
+    s = Stream.create("limits", shape=(2,), ring=4)
+    r = s.reader()
+    s.write(frame(2, 1.0), cnt0=2**63 + 5, atime=(10**10, 5))
+    slot = s._hI[layout.Header.CBindex.offset // 4]
+    s._mdQ[slot * _MD_WORDS + layout.CBFrameMD.cnt0.offset // 8] = 0   # as ImageStreamIO leaves it
+    _, info = r.read(1.0)
+    assert info.cnt0 == 2**63 + 5 and info.atime_ns == 10**10 * 10**9 + 5
+    r.close()
+    s.close()
+
+
+def test_a_header_that_moved_on_during_the_copy_gives_no_times(shm):
+    """A slot without ring metadata takes the header's times only while it is the newest frame:
+    when the header moved on during the copy, its times are unknown (0), never the next's."""
+    s = Stream.create("moved", shape=(2,), ring=4)
+
+    def write_like_update_im(value):             # the slot's metadata left at 0
+        s.write(frame(2, value), atime=(1_700_000_000 + int(value), 0))
+        slot = s._hI[layout.Header.CBindex.offset // 4]
+        for k in range(_MD_WORDS):
+            s._mdq[slot * _MD_WORDS + k] = 0
+    out = np.empty(2, np.float32)
+    write_like_update_im(1.0)
+    head = s._head()
+    info = s._copy_slot(head[0], out, head)
+    assert info.atime_ns == 1_700_000_001 * 10**9 and info.cnt0 == 1   # the newest: header's
+    write_like_update_im(2.0)                    # the header moves on after `head` was read
+    info = s._copy_slot(head[0], out, head)
+    assert (info.cnt0, info.atime_ns, info.writetime_ns) == (1, 0, 0) and out.tolist() == [1, 1]
+    s.close()
+
+
+def test_the_head_waits_out_a_write_in_progress_for_a_millisecond(shm):
+    s = Stream.create("midwrite", shape=(2,), ring=4)
+    s.write(frame(2, 1.0))
+    s._hB[layout.Header.write.offset] = 1          # a writer in the middle of a frame
+    t0 = time.monotonic()
+    assert s._head() is None
+    assert time.monotonic() - t0 >= 0.0009
+    s._hB[layout.Header.write.offset] = 0
+    assert s._head()[1] == 1
+    s.close()
+
+
+def test_reading_a_closed_stream_raises_naming_it(shm):
+    s = Stream.create("gone", shape=(2,), ring=4)
+    s.write(frame(2, 1.0))
+    head = s._head()
+    s.close()
+    for call in (s._head, lambda: s._copy_slot(head[0], np.empty(2, np.float32), head)):
+        with pytest.raises(StreamError, match="stream 'gone' is closed"):
+            call()
+
+
+def test_reading_keeps_no_objects(shm):
+    import tracemalloc
+    s = Stream.create("noleak", shape=(8,), ring=4)
+    r = s.reader()
+    out = np.empty(8, np.float32)
+    f = frame(8, 1.0)
+    for _ in range(200):                         # warm up caches and free lists
+        s.write(f)
+        r.read(1.0, out=out)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for _ in range(20000):
+        s.write(f)
+        r.read(1.0, out=out)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 100_000, f"{grown} bytes kept over 20 000 reads"
     r.close()
     s.close()
