@@ -725,14 +725,15 @@ def _fast_path(mm: mmap.mmap, sec: layout.Sections, h: layout.Header, frame_byte
     md = layout.CBFrameMD
     name = h.name.decode("ascii", "replace")
     return _fastpath.FastPath(
-        mm, name=name, frame_info=FrameInfo, bad_position=functools.partial(_raise_position_error, name),
+        mm, name=name, frame_info=FrameInfo,
+        bad_position=functools.partial(_raise_position_error, name),
         frame_bytes=frame_bytes, ring=int(h.CBsize), nsem=int(h.sem),
-        sem_cap=layout.SEMAPHORE_MAXVAL, head_wait_ns=_HEAD_WAIT_NS, data=sec.data, cb_data=sec.cb_data,
-        cb_metadata=sec.cb_metadata, md_size=layout.CBFRAMEMD_SIZE, md_cnt0=md.cnt0.offset,
-        md_cnt1=md.cnt1.offset, md_atime=md.atime.offset, md_writetime=md.writetime.offset,
-        write=_H.write.offset, cnt0=_H.cnt0.offset, cnt1=_H.cnt1.offset,
-        CBindex=_H.CBindex.offset, CBcycle=_H.CBcycle.offset, atime=_H.atime.offset,
-        writetime=_H.writetime.offset, semaphores=sec.semaphores,
+        sem_cap=layout.SEMAPHORE_MAXVAL, head_wait_ns=_HEAD_WAIT_NS, data=sec.data,
+        cb_data=sec.cb_data, cb_metadata=sec.cb_metadata, md_size=layout.CBFRAMEMD_SIZE,
+        md_cnt0=md.cnt0.offset, md_cnt1=md.cnt1.offset, md_atime=md.atime.offset,
+        md_writetime=md.writetime.offset, write=_H.write.offset, cnt0=_H.cnt0.offset,
+        cnt1=_H.cnt1.offset, CBindex=_H.CBindex.offset, CBcycle=_H.CBcycle.offset,
+        atime=_H.atime.offset, writetime=_H.writetime.offset, semaphores=sec.semaphores,
         sem_write_pid=sec.sem_write_pid)
 
 
