@@ -66,6 +66,13 @@ int128_value(__int128 v)
     return result;
 }
 
+/* The StreamError of a use after close (NULL, to return). */
+static PyObject *
+closed_error(FastPath *self)
+{
+    return PyErr_Format(StreamError, "stream '%U' is closed", self->name);
+}
+
 static int64_t
 monotonic_ns(void)
 {
@@ -94,7 +101,7 @@ FastPath_publish(FastPath *self, PyObject *const *args, Py_ssize_t nargs)
     const Layout *at = &self->at;
     if (!self->held || frame.len != at->frame_bytes) {
         if (!self->held)
-            PyErr_Format(StreamError, "stream '%U' is closed", self->name);
+            closed_error(self);
         else
             PyErr_Format(PyExc_ValueError, "frame has %zd bytes, the stream's frames %zd",
                          frame.len, at->frame_bytes);
@@ -208,10 +215,8 @@ read_head(FastPath *self, uint64_t *position, uint64_t *cnt0)
 static PyObject *
 FastPath_head(FastPath *self, PyObject *Py_UNUSED(ignored))
 {
-    if (!self->held) {
-        PyErr_Format(StreamError, "stream '%U' is closed", self->name);
-        return NULL;
-    }
+    if (!self->held)
+        return closed_error(self);
     uint64_t position, cnt0;
     int got = read_head(self, &position, &cnt0);
     if (got < 0)
@@ -221,19 +226,11 @@ FastPath_head(FastPath *self, PyObject *Py_UNUSED(ignored))
     return Py_BuildValue("(KK)", (unsigned long long)position, (unsigned long long)cnt0);
 }
 
-/* sec * 1e9 + nsec as a Python int (exact, as the Python path computes it). */
+/* sec * 1e9 + nsec as a Python int (exact, as the Python path computes it: |sec| * 1e9 < 2**94). */
 static PyObject *
 ns_value(int64_t sec, int64_t nsec)
 {
-    __int128 ns = (__int128)sec * 1000000000 + nsec;
-    if (ns >= INT64_MIN && ns <= INT64_MAX)
-        return PyLong_FromLongLong((long long)ns);
-    PyObject *s = PyLong_FromLongLong(sec), *g = PyLong_FromLong(1000000000);
-    PyObject *n = PyLong_FromLongLong(nsec), *prod = NULL, *sum = NULL;
-    if (s && g && n && (prod = PyNumber_Multiply(s, g)))
-        sum = PyNumber_Add(prod, n);
-    Py_XDECREF(s); Py_XDECREF(g); Py_XDECREF(n); Py_XDECREF(prod);
-    return sum;
+    return int128_value((__int128)sec * 1000000000 + nsec);
 }
 
 static PyObject *
@@ -257,7 +254,7 @@ FastPath_copy_slot(FastPath *self, PyObject *const *args, Py_ssize_t nargs)
     if (!self->held || out.len != at->frame_bytes || at->ring == 0 || position > INT64_MAX
             || head_position > INT64_MAX) {
         if (!self->held)
-            PyErr_Format(StreamError, "stream '%U' is closed", self->name);
+            closed_error(self);
         else
             PyErr_Format(PyExc_ValueError, "copy_slot: out has %zd bytes (frames %zd), ring %zd, "
                          "positions %llu / %llu (at most 2**63 - 1)", out.len, at->frame_bytes,

@@ -195,6 +195,11 @@ class Keywords(MutableMapping):
         self._stream_name = stream_name
         self._readonly = readonly
 
+    def _refuse_if_readonly(self, name: str, what: str) -> None:
+        if self._readonly:
+            raise StreamError(f"stream '{self._stream_name}' was opened read-only: keyword "
+                              f"{name!r} not {what}")
+
     def _index(self, name: str) -> int | None:
         key = name.encode()
         for i, kw in enumerate(self._slots):
@@ -237,9 +242,7 @@ class Keywords(MutableMapping):
 
     def set(self, name: str, value, comment: str | None = None) -> None:
         """Set keyword ``name`` (≤ 15 ASCII chars) to ``value``, optionally with a comment."""
-        if self._readonly:
-            raise StreamError(f"stream '{self._stream_name}' was opened read-only: keyword "
-                              f"{name!r} not set")
+        self._refuse_if_readonly(name, "set")
         if not name or len(name.encode()) > layout.KEYWORD_NAME_MAX:
             raise ValueError(f"keyword name {name!r} must be 1..{layout.KEYWORD_NAME_MAX} chars")
         if isinstance(value, (bool, np.bool_)) or not isinstance(
@@ -277,9 +280,7 @@ class Keywords(MutableMapping):
         kw.cnt += 1
 
     def __delitem__(self, name: str) -> None:
-        if self._readonly:
-            raise StreamError(f"stream '{self._stream_name}' was opened read-only: keyword "
-                              f"{name!r} not deleted")
+        self._refuse_if_readonly(name, "deleted")
         i = self._index(name)
         if i is None:
             raise KeyError(f"stream '{self._stream_name}' has no keyword {name!r}")

@@ -597,6 +597,8 @@ def test_ring_reads_take_exact_counters_and_times_at_their_limits(shm):
     s._mdQ[slot * _MD_WORDS + layout.CBFrameMD.cnt0.offset // 8] = 0   # as ImageStreamIO leaves it
     _, info = r.read(1.0)
     assert info.cnt0 == 2**63 + 5 and info.atime_ns == 10**10 * 10**9 + 5
+    s.write(frame(2, 2.0), atime=(2**40, 7))     # past 2**64 ns
+    assert r.read(1.0)[1].atime_ns == 2**40 * 10**9 + 7
     r.close()
     s.close()
 
