@@ -1,4 +1,5 @@
 """The compiled hot paths of Stream (streams/_fastpath.c) against the Python ones."""
+import importlib.util
 import mmap
 import os
 import subprocess
@@ -164,10 +165,13 @@ def test_the_publisher_is_safe_against_misuse():
     mapping.close()                                # nothing holds it any more
 
 
-def test_the_environment_variable_selects_the_python_path(shm):
+@pytest.mark.parametrize("value, python", [("1", True), ("0", False), ("", False)])
+def test_the_environment_variable_selects_the_python_path(shm, value, python):
+    if not python and importlib.util.find_spec("streams._fastpath") is None:
+        pytest.skip("streams._fastpath is not built here: nothing to keep")
     check = ("import streams.stream as s; "
              "print(s._fastpath is None, s.Stream.create('envpath', (2,))._fast is None)")
-    env = {**os.environ, stream_module.NO_EXTENSION_ENV: "1"}
+    env = {**os.environ, stream_module.NO_EXTENSION_ENV: value}
     out = subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True,
                          check=True).stdout.split()
-    assert out == ["True", "True"]
+    assert out == [str(python)] * 2
